@@ -1,27 +1,28 @@
-"""Why detection comes late: the person's step against the null noise of the profile, and that noise's shape.
+"""Why detection comes late: the person's step at the true bearing against the per-frame null noise.
 
 Each drive is replayed through the whole graph (`vehicle_nlos.replay.replay`)
 and its bearing profiles are analysed offline:
 
-1. Null noise, on each empty parked drive: the per-frame step statistic ``D``
-   of the detector's matched filter (`detect.step_filter`, default guard and
-   window) has a temporal spread per bearing bin (printed: the median over bins,
-   grey levels). Its covariance across bearings is decomposed: the fraction of
-   the variance carried by the top three modes, and the spread left once they
-   are projected out. A spread near the sensor bound after removing a few
-   smooth modes means the excess is structured (shared by all bearings), so a
-   whitened test could gain that factor; a spread that stays high would mean
-   noise at the scale of a person, which no test removes.
-2. Signal, on each approaching parked drive: the person's step in the cumulative
-   profile ``C(b) = integral_0^b x`` at the TRUE bearing (mean of C above the
-   person minus below, against the first valid second) at 2, 1 and 0.5 s before
-   emergence, in grey levels, and its ratio to the null spread of (1) with and
-   without the modes: the per-frame SNR a detector can work with.
+1. Null noise, on each empty parked drive: the temporal spread per bearing bin
+   of the detector's matched-filter output ``D`` (`detect.step_filter`, default
+   guard and window), median over bins, in grey levels. For scale: on a
+   re-render of parked_empty with lossless video and no camera vibration it is
+   0.034 (sensor noise only), with vibration 0.047, as committed (H.264) 0.071.
+2. Signal, on each approaching parked drive, 1 and 0.5 s before emergence: the
+   per-frame SNR at the TRUE bearing (the strongest of the +-2 bins around it,
+   averaged over +-0.1 s) of three linear tests, each normalised by its own null
+   spread on the first empty drive: (a) D as the detector uses it; (b) D with
+   that drive's top three cross-bearing modes (93-95% of D's null variance)
+   projected out of both; (c) the whitened step test on the cumulative profile
+   ``C(b) = integral_0^b x``: ``u^T S^-1 c / sqrt(u^T S^-1 u)`` for a step u at
+   the bearing (softened over +-2 bins), S the empty drive's covariance of C
+   shrunk 5% toward its diagonal: the most powerful linear test of a step in
+   that noise. Those modes are mostly the overlap of D's sliding windows (they
+   are as strong on the lossless, still render), and a person's response lies in
+   them too: (b) and (c) gain nothing over (a), so the per-frame SNR is set by
+   the signal and the video, not by the choice of linear statistic.
 
-The sensor bound printed beside it is ``noise * sqrt(2 / (n_pixels / 2))``: two
-halves of the observation region, each averaged over its pixels.
-
-    python bench/null_modes.py [--empty parked_empty parked_standing] [--drives parked_approach ...]
+    python bench/null_modes.py [--empty parked_empty ...] [--drives parked_approach ...]
 """
 
 from __future__ import annotations
@@ -38,45 +39,81 @@ from vehicle_nlos.replay import replay
 
 ROOT = Path(__file__).resolve().parents[1]
 MODES = 3
-LEADS = (2.0, 1.0, 0.5)
+LEADS = (1.0, 0.5)
 
 
-def profiles(name: str) -> tuple[np.ndarray, np.ndarray, np.ndarray, float, float]:
-    """(stamps, bearings, x of the valid frames, median per-pixel noise, median pixel count)."""
+def profiles(name: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(stamps, bearings, x) of the drive's valid profiles."""
     res = replay(ROOT / "sim_data" / name / "drive.yaml")
     ok = [p for p in res.profiles if p.valid]
-    return (np.array([p.stamp for p in ok]), np.asarray(ok[0].bearings_deg), np.stack([p.x for p in ok]),
-            float(np.median([p.noise for p in ok])), float(np.median([p.n_pixels for p in ok])))
+    return np.array([p.stamp for p in ok]), np.asarray(ok[0].bearings_deg), np.stack([p.x for p in ok])
 
 
-def null_spread(x: np.ndarray, bearings: np.ndarray) -> tuple[float, float, float]:
-    """(median per-bin std of D, fraction of its variance in the top modes, median std with them removed)."""
+def null_spread(x: np.ndarray, bearings: np.ndarray) -> float:
+    """Median over bins of the temporal spread of D (grey levels)."""
     cfg = DetectorConfig()
     bin_deg = float(np.median(np.diff(bearings)))
     D = np.stack([step_filter(xi, math.radians(bin_deg), round(cfg.match_guard_deg / bin_deg),
                               round(cfg.match_window_deg / bin_deg)) for xi in x])
-    D -= D.mean(axis=0)
-    w, V = np.linalg.eigh(np.cov(D.T))
-    top = V[:, -MODES:]
-    rest = D - (D @ top) @ top.T
-    return float(np.median(D.std(axis=0))), float(w[-MODES:].sum() / w.sum()), float(np.median(rest.std(axis=0)))
+    return float(np.median(D.std(axis=0)))
 
 
-def step_at_truth(t: np.ndarray, bearings: np.ndarray, x: np.ndarray, truth: drive_format.Truth) -> dict:
-    """The person's step in C at the true bearing, LEADS seconds before the first emergence (grey levels)."""
+class Tests:
+    """The three per-frame tests of the module docstring, with their null statistics from an empty drive."""
+
+    def __init__(self, bearings: np.ndarray, x_empty: np.ndarray) -> None:
+        cfg = DetectorConfig()
+        self.bin_rad = math.radians(float(np.median(np.diff(bearings))))
+        self.guard = round(math.radians(cfg.match_guard_deg) / self.bin_rad)
+        self.window = round(math.radians(cfg.match_window_deg) / self.bin_rad)
+        D = self.D(x_empty)
+        self.D_mean = D.mean(axis=0)
+        _, V = np.linalg.eigh(np.cov((D - self.D_mean).T))
+        self.V = V[:, -MODES:]
+        C = self.C(x_empty)
+        self.C_mean = C.mean(axis=0)
+        S = np.cov((C - self.C_mean).T)
+        S = 0.95 * S + 0.05 * np.diag(np.diag(S))
+        n = bearings.size
+        j = np.arange(n)
+        U = np.clip((j[None, :] - j[:, None] + 2.5) / 5.0, 0.0, 1.0)  # row k: a step at bin k
+        SiU = np.linalg.solve(S, U.T)
+        self.W = SiU / np.sqrt(np.einsum("jk,kj->j", U, SiU))  # column k: the whitened test of a step at k
+        self.scales = [self._raw(D).std(axis=0), self._projected(D).std(axis=0), self._white(C).std(axis=0)]
+
+    def D(self, x: np.ndarray) -> np.ndarray:
+        return np.stack([step_filter(xi, self.bin_rad, self.guard, self.window) for xi in x])
+
+    def C(self, x: np.ndarray) -> np.ndarray:
+        return np.cumsum(x, axis=1) * self.bin_rad
+
+    def _raw(self, D: np.ndarray) -> np.ndarray:
+        return D - self.D_mean
+
+    def _projected(self, D: np.ndarray) -> np.ndarray:
+        r = D - self.D_mean
+        return r - (r @ self.V) @ self.V.T
+
+    def _white(self, C: np.ndarray) -> np.ndarray:
+        return (C - self.C_mean) @ self.W
+
+    def snr(self, x: np.ndarray) -> list[np.ndarray]:
+        """Per-frame, per-bin z of the three tests (the empty drive's mean removed, its spread divided out)."""
+        D, C = self.D(x), self.C(x)
+        return [f(a) / s for f, a, s in zip((self._raw, self._projected, self._white), (D, D, C), self.scales)]
+
+
+def snr_at_truth(t: np.ndarray, bearings: np.ndarray, z: np.ndarray, truth: drive_format.Truth) -> dict:
+    """|z| at the true bearing (strongest of +-2 bins, mean over +-0.1 s), LEADS s before the first emergence."""
     person = min((p for p in truth.people if p.get("t_emerge") is not None), key=lambda p: p["t_emerge"])
-    rows = person["rows"]
-    tt, bb = np.array([r["t"] for r in rows]), np.array([r["bearing"] for r in rows])
-    C = np.cumsum(x, axis=1) * math.radians(float(np.median(np.diff(bearings))))
-    C -= C[t < t[0] + 1.0].mean(axis=0)
+    tt = np.array([r["t"] for r in person["rows"]])
+    bb = np.array([r["bearing"] for r in person["rows"]])
     out = {}
     for lead in LEADS:
         sel = np.abs(t - (person["t_emerge"] - lead)) <= 0.1
-        if not sel.any():
-            continue
-        j = int(np.argmin(np.abs(bearings - np.interp(person["t_emerge"] - lead, tt, bb))))
-        lo, hi = max(j - 3, 1), min(j + 4, len(bearings) - 1)
-        out[lead] = float(np.mean(C[sel, hi:].mean(axis=1) - C[sel, :lo].mean(axis=1)))
+        if sel.any():
+            j = int(np.argmin(np.abs(bearings - np.interp(person["t_emerge"] - lead, tt, bb))))
+            out[lead] = float(np.mean(np.abs(z[sel, max(j - 2, 0):j + 3]).max(axis=1)))
     return out
 
 
@@ -88,23 +125,18 @@ def main() -> None:
                                                     "parked_approach_fast", "parked_two_people"])
     args = ap.parse_args()
 
-    print(f"null noise of the step statistic D (grey levels), top {MODES} cross-bearing modes:")
-    print(f"{'drive':34s} {'std D':>7s} {'modes':>6s} {'std rest':>9s} {'sensor':>7s}")
-    nulls = []
+    print("null noise of the step statistic D (grey levels, median over bearing bins of its spread in time):")
     for name in args.empty:
-        _, b, x, noise, npx = profiles(name)
-        raw, frac, rest = null_spread(x, b)
-        nulls.append((raw, rest))
-        print(f"{name:34s} {raw:7.3f} {frac:6.0%} {rest:9.3f} {noise * math.sqrt(4.0 / npx):7.3f}")
-    raw0, rest0 = nulls[0]
-
-    print(f"\nperson's step at the true bearing (grey levels) and per-frame SNR against {args.empty[0]}'s "
-          f"null (raw / modes removed):")
+        _, b, x = profiles(name)
+        print(f"  {name:34s} {null_spread(x, b):.3f}")
+    _, b, x_empty = profiles(args.empty[0])
+    tests = Tests(b, x_empty)
+    print(f"\nper-frame SNR at the true bearing, nulls from {args.empty[0]}: D / D without the modes / whitened step in C")
     for name in args.drives:
-        t, b, x, _, _ = profiles(name)
-        steps = step_at_truth(t, b, x, drive_format.load_truth(ROOT / "sim_data" / name / "truth.json"))
-        cells = "  ".join(f"-{lead:.1f} s: {s:+.3f} ({abs(s) / raw0:4.1f} / {abs(s) / rest0:4.1f})"
-                          for lead, s in steps.items())
+        t, b, x = profiles(name)
+        truth = drive_format.load_truth(ROOT / "sim_data" / name / "truth.json")
+        per_test = [snr_at_truth(t, b, z, truth) for z in tests.snr(x)]
+        cells = "   ".join(f"-{lead:.1f} s: " + " / ".join(f"{r[lead]:4.1f}" for r in per_test) for lead in per_test[0])
         print(f"{name:34s} {cells}")
 
 
