@@ -14,7 +14,7 @@ from __future__ import annotations
 import numpy as np
 
 from vehicle_nlos.background import GroundBackground
-from vehicle_nlos.msgs import GroundPatch, Residual
+from vehicle_nlos.msgs import Fault, GroundPatch, Residual
 from vehicle_nlos.runtime import Node, Param
 
 _D = GroundBackground()
@@ -43,6 +43,7 @@ class Background(Node):
         self.logic = GroundBackground(**{k: self.param(k) for k in self.PARAMS})
         self.pub = self.create_publisher("ground/residual")
         self.create_subscription("ground/patch", self.on_patch)
+        self.rewarming = False  # reset, and no valid residual since: invalid residuals say BACKGROUND_RESET
 
     def on_patch(self, msg: GroundPatch) -> None:
         if not msg.valid:
@@ -53,8 +54,11 @@ class Background(Node):
         r = self.logic.update(msg.values, msg.mask, msg.counts, msg.stamp)
         if r.reset:
             self.log.info("t=%.3f %s", msg.stamp, r.reason)
+        self.rewarming = (self.rewarming or r.reset) and not r.valid
+        faults = Fault.NONE if r.valid else Fault.BACKGROUND_RESET if self.rewarming else Fault.STARTUP
         self.pub.publish(Residual(stamp=msg.stamp, seq=msg.seq, valid=r.valid, values=r.values, mask=r.mask,
-                                  quality=msg.quality, n_pixels=r.n_pixels, reset=r.reset, counts=r.counts))
+                                  quality=msg.quality, n_pixels=r.n_pixels, reset=r.reset, counts=r.counts,
+                                  faults=faults))
 
 
 NODE = Background

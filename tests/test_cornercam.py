@@ -340,3 +340,42 @@ def test_parked_approach_bearing_tracks_the_truth_and_the_person_is_seen(name):
     assert len(near_truth) >= 10
     assert np.mean(near_truth) < -0.6, near_truth
     assert abs(np.mean(near_empty)) < 0.4, near_empty
+
+
+def test_a_background_reset_reaches_the_detector_as_its_fault_not_as_a_bare_outage():
+    """A sudden global change resets the background: until it is warm again every residual and profile says
+    BACKGROUND_RESET (the first warm-up says STARTUP), and the detector reports that bit while UNAVAILABLE."""
+    from vehicle_nlos.detect import Detector
+    from vehicle_nlos.msgs import AlertLevel, Fault, GroundPatch
+    from vehicle_nlos.nodes.background import Background
+    from vehicle_nlos.nodes.corner_inference import CornerInference
+    from vehicle_nlos.runtime import DeterministicExecutor
+
+    ex = DeterministicExecutor()
+    ex.add_node(Background("background"))
+    ex.add_node(CornerInference("corner_inference"))
+    residuals, detections = [], []
+    detector = Detector()
+    ex.subscribe("/ground/residual", residuals.append)
+    ex.subscribe("/nlos/profile", lambda p: detections.append(detector.update(p)))
+    ex.start()
+    rng = np.random.default_rng(9)
+    counts = observation_counts(rng)
+    floor = (100 + 20 * rng.standard_normal(counts.shape)).astype(np.float32)
+    jump = 120
+    for k in range(200):
+        values, mask = synthetic_residual(rng, counts, 0 * TARGETS["narrow"])
+        gain = 1.3 if k >= jump else 1.0  # the sun comes out: far beyond jump_fraction
+        ex.publish("/ground/patch", GroundPatch(stamp=k / 30, seq=k, values=gain * floor + values, mask=mask,
+                                                H=np.eye(3), counts=counts, n_pixels=int(counts.sum())))
+    ex.stop()
+    first_valid = next(k for k, r in enumerate(residuals) if r.valid)
+    assert all(r.faults == Fault.STARTUP for r in residuals[:first_valid])
+    assert residuals[jump].reset and not residuals[jump].valid
+    back = next(k for k in range(jump, 200) if residuals[k].valid)
+    assert back > jump + 1
+    assert all(r.faults == Fault.BACKGROUND_RESET for r in residuals[jump:back])
+    assert all(r.faults == Fault.NONE for r in residuals[back:])
+    during = detections[jump:back]
+    assert all(d.level == AlertLevel.UNAVAILABLE and d.faults & Fault.BACKGROUND_RESET for d in during)
+    assert all(d.level == AlertLevel.UNAVAILABLE and d.faults & Fault.STARTUP for d in detections[:first_valid])

@@ -420,6 +420,7 @@ class Detector:
         x, std, b = (np.asarray(a, dtype=np.float64) for a in (p.x, p.std, p.bearings_deg))
         shapes_ok = x.ndim == 1 and x.shape == std.shape == b.shape and x.size >= 3
         if not p.valid:  # invalid profiles carry NaN by design; say why if we can
+            faults |= p.faults
             if not faults and self._startup:
                 faults |= Fault.STARTUP  # the pipeline upstream is still warming up (background, noise)
         elif not shapes_ok or not (np.all(np.isfinite(x)) and np.all(np.isfinite(std)) and np.all(std > 0)):

@@ -108,6 +108,7 @@ class Residual(Message):
     n_pixels: int = 0
     reset: bool = False  # the background was re-initialised at this frame
     counts: np.ndarray | None = None  # int32 image pixels per cell (weights); None: 1 per mask cell
+    faults: Fault = Fault.NONE  # why an invalid residual is invalid (STARTUP, BACKGROUND_RESET)
 
 
 @dataclass(slots=True, kw_only=True)
@@ -122,6 +123,7 @@ class BearingProfile(Message):
     noise: float = float("nan")  # per-pixel noise std estimate (sqrt(lambda))
     n_pixels: int = 0
     quality: StabQuality = field(default_factory=StabQuality)
+    faults: Fault = Fault.NONE  # upstream reasons an invalid profile is invalid (from the residual)
 
 
 @dataclass(slots=True, kw_only=True)
