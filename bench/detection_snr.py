@@ -22,7 +22,7 @@ and its bearing profiles are analysed offline:
    them too: (b) and (c) gain nothing over (a), so the per-frame SNR is set by
    the signal and the video, not by the choice of linear statistic.
 
-    python bench/null_modes.py [--empty parked_empty ...] [--drives parked_approach ...]
+    python bench/detection_snr.py [--empty parked_empty ...] [--drives parked_approach ...]
 """
 
 from __future__ import annotations
