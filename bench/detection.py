@@ -1,7 +1,7 @@
 """Detection benchmark: replay every committed sim drive through the full node graph and print
 the figures of shared/spec/evaluation.md per drive and in summary.
 
-    python bench/detection.py [sim_data/NAME ...] [--keep DIR]
+    python bench/detection.py [sim_data/NAME ...] [--keep DIR] [--param node.key:=value ...]
 
 Each drive (``sim_data/<name>/drive.yaml`` with its ``truth.json``) is replayed by
 `vehicle_nlos.replay.replay` (camera_ingest -> stabilizer -> background ->
@@ -43,6 +43,8 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("drives", nargs="*", help="drive folders or drive.yaml files (default: sim_data/*)")
     ap.add_argument("--keep", type=Path, help="keep the CAN logs in this folder")
+    ap.add_argument("--param", action="append", default=[], metavar="NODE.KEY:=VALUE",
+                    help="parameter override for every replay, as `vehicle-nlos replay --param` (repeatable)")
     args = ap.parse_args(argv)
     paths = drives(args.drives)
     if not paths:
@@ -61,7 +63,7 @@ def main(argv: list[str] | None = None) -> int:
         name = path.parent.name
         truth = load_truth(path.parent / "truth.json")
         log = out_dir / f"{name}.log"
-        result = replay(path, can_log=log)
+        result = replay(path, can_log=log, params=args.param)
         dt = result.wall_s
         frames += truth.frames
         wall += dt
