@@ -3,7 +3,8 @@
 The source is a recorded drive (``drive``: its ``video:``/``topic:`` decide),
 a file (``path``, ``source: auto`` infers video / image folder / bag), or a
 live camera (``source: depthai`` or ``v4l2``). Each ``poll`` publishes at most
-one `Image`. A corrupt frame, a stalled camera or a lost device is published
+one `Image`; a file is decoded ``read_ahead`` frames ahead in a thread (same
+frames, same order: `vehicle_nlos.camera.readahead`). A corrupt frame, a stalled camera or a lost device is published
 as an Image with ``valid=False`` (and an empty array), so downstream says
 UNAVAILABLE instead of guessing; a lost device is reopened with back-off.
 """
@@ -16,6 +17,7 @@ import numpy as np
 
 from vehicle_nlos.camera import SOURCES, DeviceLost, Frame, Source, source_from_config
 from vehicle_nlos.camera.base import Backoff
+from vehicle_nlos.camera.readahead import ReadAhead
 from vehicle_nlos.errors import SourceError
 from vehicle_nlos.msgs import Image
 from vehicle_nlos.runtime import Param, SourceNode
@@ -36,6 +38,7 @@ class CameraIngest(SourceNode):
         "start_s": Param(0.0, "files: publish from this drive time on (earlier frames are skipped)", min=0.0),
         "duration_s": Param(0.0, "files: stop after this many seconds of drive (0 = to the end)", min=0.0),
         "clock": Param("fps", "file stamps: k/fps or the container's own", choices=("fps", "container")),
+        "read_ahead": Param(4, "files: frames decoded ahead in a thread (0 = decode in poll)", min=0, max=64),
         "encoding": Param("mono8", "published encoding (mono8: luma, Y plane when the video is YUV)",
                           choices=("mono8", "bgr8")),
         "frame_id": Param("camera", "frame_id of the published images"),
@@ -61,6 +64,8 @@ class CameraIngest(SourceNode):
         self.backoff = Backoff(self.param("reconnect_min_s"), self.param("reconnect_max_s"))
         self.source: Source = source_from_config(self.params, timeout_s=POLL_S)
         self.live = self.source.live
+        if not self.live and self.param("read_ahead") > 0:  # decode the next frames while the graph works
+            self.source = ReadAhead(self.source, self.param("read_ahead"))
         self.last_frame_wall = time.monotonic()
         self.seq = -1
         try:

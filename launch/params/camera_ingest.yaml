@@ -10,6 +10,7 @@ camera_ingest:
     start_s: 0.0               # files: publish from this drive time on
     duration_s: 0.0            # files: this many seconds of drive (0 = to the end)
     clock: fps                 # files: fps (k/fps, drive-format.md) | container (its own stamps)
+    read_ahead: 4              # files: frames decoded ahead in a thread while the graph works (0 = off)
     encoding: mono8            # mono8 (luma; the Y plane of YUV video) | bgr8
     frame_id: camera
     # live cameras
