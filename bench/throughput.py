@@ -59,6 +59,7 @@ import numpy as np
 
 from vehicle_nlos import drive as drive_format
 from vehicle_nlos.camera import source_for_drive
+from vehicle_nlos.camera.readahead import ReadAhead
 from vehicle_nlos.msgs import Detection, Image
 from vehicle_nlos.nodes.can_alert import CanAlert
 from vehicle_nlos.runtime import (DeterministicExecutor, NodeSpec, Param, SourceNode, ThreadedExecutor, build,
@@ -227,7 +228,10 @@ def replay_fps_single_blas_thread(drive_yaml: Path, launch_file: Path | None) ->
 
 class PacedCamera(SourceNode):
     """Bench source: decodes a drive's video (looping) and publishes one frame per 1/fps s of wall time,
-    stamped with CLOCK_MONOTONIC at publish (the live cameras' clock), like a camera driver would."""
+    stamped with CLOCK_MONOTONIC at publish (the live cameras' clock), like a camera driver would.
+
+    The video is decoded in a read-ahead thread (as a V4L2 or DepthAI driver grabs in its own thread),
+    so the frame is ready at its tick and the publish time is the frame's arrival."""
 
     PARAMS = {
         "drive": Param("", "drive.yaml whose video is played"),
@@ -238,7 +242,7 @@ class PacedCamera(SourceNode):
     def on_start(self) -> None:
         self.pub = self.create_publisher("camera/image_raw")
         self.drive = drive_format.load(self.param("drive"))
-        self.src = source_for_drive(self.drive, encoding="mono8")
+        self.src = ReadAhead(source_for_drive(self.drive, encoding="mono8"), depth=2)
         self.src.open()
         self.period = 1.0 / self.param("fps")
         self.n = int(self.param("duration_s") * self.param("fps"))

@@ -13,13 +13,22 @@ An exception in a callback propagates (with a note naming the node) unless the
 node has ``respawn=True``: then it is logged, the node is re-created and
 started at once (``respawn_delay`` is a live setting), and the run goes on.
 
-`ThreadedExecutor`: live. Each node runs its callbacks in its own thread (a
-source polls in its thread); every subscription is a keep-last queue of the
-topic's QoS depth, so a slow node drops old frames and a publisher never
-waits. Timers and ``now()`` run on CLOCK_MONOTONIC, the live cameras' clock. An exception in a callback is logged with
-the node's name; a node with ``respawn=True`` is re-created after
-``respawn_delay`` s, any other node is stopped. ``run()`` returns on SIGINT or
-SIGTERM and shuts everything down within ``shutdown_timeout_s``.
+`ThreadedExecutor`: live. Each node has its own thread (a source polls in
+its thread), and the callbacks of one node never run concurrently. A
+source's frame goes into every subscriber's keep-last queue (the topic's QoS
+depth), so the camera never waits and a slow node drops old frames. What a
+processing node publishes is delivered when its callback has returned, in
+the same thread, to every subscriber that is idle with nothing queued (its
+publications follow, breadth-first): a chain of nodes thus runs back to
+back in one thread, with no thread hand-over, GIL hand-over or queueing per
+stage, which is what the frame-to-CAN latency is made of. A subscriber that
+is busy gets the message in its keep-last queue instead, for its own thread
+(``inline=False``: always so). Timers and ``now()`` run on CLOCK_MONOTONIC,
+the live cameras' clock; a timer fires in its node's thread when the node is
+free. An exception in a callback is logged with the node's name; a node with
+``respawn=True`` is re-created by its own thread after ``respawn_delay`` s,
+any other node is stopped. ``run()`` returns on SIGINT or SIGTERM and shuts
+everything down within ``shutdown_timeout_s``.
 """
 
 from __future__ import annotations
@@ -72,7 +81,8 @@ class _Slot:
     started: bool = False
     source_active: bool = False
     dead: bool = False
-    busy: bool = False
+    busy: bool = False  # threaded: one of its callbacks runs (in its own thread or inline in another)
+    respawning: bool = False  # threaded: it raised; its own thread re-creates it after respawn_delay
     rr: int = 0  # round-robin position over subscriptions
     cond: threading.Condition = field(default_factory=threading.Condition)
     thread: threading.Thread | None = None
@@ -446,13 +456,17 @@ class DeterministicExecutor(Executor):
 
 
 class ThreadedExecutor(Executor):
-    """Live executor: one thread per node, keep-last queues, monotonic-clock timers (see module docstring)."""
+    """Live executor: a thread per node, inline chains, keep-last queues, monotonic-clock timers
+    (see the module docstring)."""
 
-    def __init__(self, *, shutdown_timeout_s: float = 0.5, stats_period_s: float | None = None) -> None:
+    def __init__(self, *, shutdown_timeout_s: float = 0.5, stats_period_s: float | None = None,
+                 inline: bool = True) -> None:
         super().__init__(monitor_clock=time.monotonic)
         self.shutdown_timeout_s = shutdown_timeout_s
         self.stats_period_s = stats_period_s
+        self.inline = inline
         self._stop = threading.Event()
+        self._local = threading.local()  # .outbox, .running: publications of callbacks this thread runs
 
     def now(self) -> float:
         """Live time: CLOCK_MONOTONIC seconds, the time base of live camera stamps (DepthAI host
@@ -527,22 +541,68 @@ class ThreadedExecutor(Executor):
         return timer
 
     def _deliver(self, pub: Publisher, msg: Message) -> None:
-        self._inject(self._entries[pub.resolved], msg)
+        entry = self._entries[pub.resolved]
+        if self.inline and getattr(self._local, "running", False) and not isinstance(pub.node, SourceNode):
+            self.monitor.record(entry.name, self._nominal(entry))
+            self._local.outbox.append((entry, msg))  # delivered when the publishing callback has returned
+        else:
+            self._inject(entry, msg)
 
     def _inject(self, entry: _Entry, msg: Message) -> None:
         self.monitor.record(entry.name, self._nominal(entry))
         for sub in entry.subs:
             slot = self._slot_of.get(sub.node)
-            if slot is None or not sub.active:
-                continue
-            with slot.cond:
-                q = sub.queue
-                if q.maxlen is not None and len(q) == q.maxlen:
-                    self.monitor.record_drop(entry.name)
-                q.append(msg)
-                slot.cond.notify()
+            if slot is not None and sub.active:
+                self._enqueue(slot, sub, entry, msg)
 
     # ------------------------------------------------------------ internals
+
+    def _enqueue(self, slot: _Slot, sub: Subscription, entry: _Entry, msg: Message) -> None:
+        """Hand ``msg`` to the subscriber's own thread (keep-last: a full queue drops its oldest)."""
+        with slot.cond:
+            q = sub.queue
+            if q.maxlen is not None and len(q) == q.maxlen:
+                self.monitor.record_drop(entry.name)
+            q.append(msg)
+            slot.cond.notify()
+
+    def _flush(self) -> None:
+        """Deliver what the callbacks run by this thread published, breadth-first in a fixed order.
+
+        A subscriber that is idle with nothing queued runs at once in this
+        thread (its own publications join the outbox); any other gets the
+        message in its keep-last queue. The slot that started the flush stays
+        claimed until it ends, so the graph never looks idle in between.
+        """
+        outbox = self._local.outbox
+        while outbox:
+            entry, msg = outbox.popleft()
+            for sub in entry.subs:
+                slot = self._slot_of.get(sub.node)
+                if slot is None or not sub.active:
+                    continue
+                if self._claim_inline(slot):
+                    try:
+                        self._call(slot, sub.callback, msg)
+                    finally:
+                        self._release(slot)
+                else:
+                    self._enqueue(slot, sub, entry, msg)
+
+    def _claim_inline(self, slot: _Slot) -> bool:
+        """Claim a processing node for a callback in the current thread: only if nothing of it runs
+        or waits (so its messages keep their order). Sources are never run inline: their thread polls."""
+        with slot.cond:
+            if (slot.busy or slot.dead or slot.respawning or not slot.started or slot.source_active
+                    or self._stop.is_set() or any(s.queue for s in slot.node._subscriptions)):
+                return False
+            slot.busy = True
+            return True
+
+    def _release(self, slot: _Slot) -> None:
+        with slot.cond:
+            slot.busy = False
+            slot.cond.notify()  # its own thread may wait for it (a due timer, a queued message)
 
     def _install_signals(self) -> dict[int, Any]:
         if threading.current_thread() is not threading.main_thread():
@@ -559,7 +619,8 @@ class ThreadedExecutor(Executor):
             if slot.dead:
                 continue
             with slot.cond:
-                if slot.source_active or slot.busy or any(s.queue for s in slot.node._subscriptions):
+                if (slot.source_active or slot.busy or slot.respawning
+                        or any(s.queue for s in slot.node._subscriptions)):
                     return False
         return True
 
@@ -568,27 +629,45 @@ class ThreadedExecutor(Executor):
         slot.thread.start()
 
     def _work(self, slot: _Slot) -> None:
+        self._local.outbox = deque()
         while not self._stop.is_set() and not slot.dead:
-            if slot.source_active:
-                item = self._next(slot, wait_s=0.0)
-                if item is not None:
-                    self._call(slot, *item)
-                if slot.source_active and not self._stop.is_set():
-                    node = slot.node
-                    more = self._call(slot, node.poll, timed=False)
-                    if more is False and slot.node is node:
-                        slot.source_active = False
-                        node.log.info("end of stream")
-            else:
-                item = self._next(slot, wait_s=0.1)
-                if item is not None:
-                    self._call(slot, *item)
-        if not slot.dead:
-            self._detach(slot.node)
-            _safe_stop(slot.node)
+            if slot.respawning:
+                self._respawn(slot)
+                continue
+            item = self._next(slot, wait_s=0.0 if slot.source_active else 0.1)
+            if item is not None:
+                self._run(slot, *item)
+            if slot.source_active and not slot.respawning and not self._stop.is_set():
+                node = slot.node
+                with slot.cond:
+                    slot.busy = True  # never claimed by others (sources do not run inline)
+                more = self._run(slot, node.poll, timed=False)
+                if more is False and slot.node is node and not slot.respawning:
+                    slot.source_active = False
+                    node.log.info("end of stream")
+        with slot.cond:  # wait for a callback another thread may still run for this node
+            while slot.busy:
+                slot.cond.wait(0.05)
+            if slot.dead:
+                return
+            slot.busy = True
+        self._detach(slot.node)
+        _safe_stop(slot.node)
+
+    def _run(self, slot: _Slot, fn: Callable[..., Any], *args: Any, timed: bool = True) -> Any:
+        """Run one callback of the claimed slot in its own thread, then deliver what it published."""
+        self._local.running = True
+        try:
+            result = self._call(slot, fn, *args, timed=timed)
+            self._flush()
+            return result
+        finally:
+            self._local.running = False
+            self._release(slot)
 
     def _next(self, slot: _Slot, wait_s: float) -> tuple[Callable[..., Any], ...] | None:
-        """The next ready callback of the slot's node (due timers first, then round-robin messages)."""
+        """Claim the slot for its next ready callback (due timers first, then round-robin messages);
+        None if nothing is ready within ``wait_s`` (or another thread runs the node meanwhile)."""
         deadline = time.monotonic() + wait_s
         with slot.cond:
             while True:
@@ -596,28 +675,30 @@ class ThreadedExecutor(Executor):
                 now = time.monotonic()
                 timers = [t for t in node._timers if t.active]
                 due = min(timers, key=lambda t: (t.due, t.seq), default=None)
-                if due is not None and due.due <= now:
-                    due.due += due.period_s
-                    if due.due <= now:  # fell behind: skip the missed calls, keep the phase
-                        due.due = now + due.period_s
-                    slot.busy = True
-                    return (due.callback,)
-                subs = node._subscriptions
-                for i in range(len(subs)):
-                    sub = subs[(slot.rr + i) % len(subs)]
-                    if sub.queue:
-                        slot.rr = (slot.rr + i + 1) % len(subs)
+                if not slot.busy and not slot.respawning:
+                    if due is not None and due.due <= now:
+                        due.due += due.period_s
+                        if due.due <= now:  # fell behind: skip the missed calls, keep the phase
+                            due.due = now + due.period_s
                         slot.busy = True
-                        return (sub.callback, sub.queue.popleft())
+                        return (due.callback,)
+                    subs = node._subscriptions
+                    for i in range(len(subs)):
+                        sub = subs[(slot.rr + i) % len(subs)]
+                        if sub.queue:
+                            slot.rr = (slot.rr + i + 1) % len(subs)
+                            slot.busy = True
+                            return (sub.callback, sub.queue.popleft())
                 remaining = deadline - now
-                if remaining <= 0 or self._stop.is_set():
+                if remaining <= 0 or self._stop.is_set() or slot.respawning:
                     return None
-                if due is not None:
+                if due is not None and not slot.busy:
                     remaining = min(remaining, due.due - now)
                 slot.cond.wait(remaining)
 
     def _call(self, slot: _Slot, fn: Callable[..., Any], *args: Any, timed: bool = True) -> Any:
-        """Run one callback of the slot's node; ``timed=False`` for ``poll`` (it waits for the device)."""
+        """Run one callback of the slot's node (claimed by the caller); ``timed=False`` for ``poll``
+        (it waits for the device). A failure stops the node, or marks it for respawn by its thread."""
         node = slot.node
         t0 = time.perf_counter()
         try:
@@ -626,23 +707,20 @@ class ThreadedExecutor(Executor):
             node.log.error("node '%s': exception in %s: %r", node.fqn, getattr(fn, "__name__", fn), exc,
                            exc_info=exc)
             self.monitor.record_error(node.fqn, slot.respawn)
+            self._detach(node)
+            _safe_stop(node)
             if slot.respawn:
-                self._respawn(slot)
+                slot.respawning = True
             else:
                 node.log.error("node '%s' stopped (respawn is false)", node.fqn)
                 slot.dead = True
-                self._detach(node)
-                _safe_stop(node)
             return None
         finally:
-            slot.busy = False
             if timed and not slot.internal:
                 self.monitor.record_call(node.fqn, time.perf_counter() - t0)
 
     def _respawn(self, slot: _Slot) -> None:
-        old = slot.node
-        self._detach(old)
-        _safe_stop(old)
+        """In the slot's own thread: wait ``respawn_delay``, then re-create and start the node."""
         delay = slot.respawn_delay
         while not self._stop.wait(delay):
             new = self._rebuild(slot)
@@ -653,7 +731,9 @@ class ThreadedExecutor(Executor):
                 self._detach(new)
                 delay = max(delay, 0.5)
                 continue
-            slot.source_active = isinstance(new, SourceNode)
+            with slot.cond:
+                slot.source_active = isinstance(new, SourceNode)
+                slot.respawning = False
             new.log.warning("node '%s' respawned", new.fqn)
             return
         slot.dead = True  # shutting down while waiting to respawn: the old node is already stopped

@@ -1,0 +1,155 @@
+"""Threaded executor, inline chains: a processing node's output runs on in its thread, node semantics kept."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+from graph_nodes import FakeCamera, Smoother
+
+from vehicle_nlos.msgs import AlertLevel, CanStatus, Detection, Residual
+from vehicle_nlos.runtime import Node, Param, ThreadedExecutor
+
+
+class Stage(Node):
+    """residual -> detection, recording the thread each message ran in and any overlap of its callbacks."""
+
+    def on_start(self) -> None:
+        self.threads: list[str] = []
+        self.seqs: list[int] = []
+        self.overlaps = 0
+        self._running = threading.Lock()
+        self.pub = self.create_publisher("nlos/detection")
+        self.create_subscription("ground/residual", self.on_residual)
+
+    def _enter(self) -> None:
+        if not self._running.acquire(blocking=False):
+            self.overlaps += 1  # another callback of this node is running right now
+            self._running.acquire()
+
+    def on_residual(self, msg: Residual) -> None:
+        self._enter()
+        try:
+            self.threads.append(threading.current_thread().name)
+            self.seqs.append(msg.seq)
+            self.pub.publish(Detection(stamp=msg.stamp, seq=msg.seq, level=AlertLevel.CLEAR))
+        finally:
+            self._running.release()
+
+
+class Sink(Node):
+    """detection (depth 10, reliable) and a fast timer, all checked for overlap and order."""
+
+    PARAMS = {"work_s": Param(0.0, "busy time per detection (s)", min=0.0),
+              "period_s": Param(60.0, "timer period (s)", min=0.001)}
+
+    def on_start(self) -> None:
+        self.threads: list[str] = []
+        self.seqs: list[int] = []
+        self.ticks = 0
+        self.overlaps = 0
+        self._running = threading.Lock()
+        self.pub = self.create_publisher("nlos/can_status")
+        self.create_subscription("nlos/detection", self.on_detection)
+        self.create_timer(self.param("period_s"), self.on_timer)
+
+    def _enter(self) -> None:
+        if not self._running.acquire(blocking=False):
+            self.overlaps += 1
+            self._running.acquire()
+
+    def on_detection(self, msg: Detection) -> None:
+        self._enter()
+        try:
+            self.threads.append(threading.current_thread().name)
+            self.seqs.append(msg.seq)
+            if self.param("work_s"):
+                time.sleep(self.param("work_s"))
+            self.pub.publish(CanStatus(stamp=msg.stamp, seq=msg.seq))
+        finally:
+            self._running.release()
+
+    def on_timer(self) -> None:
+        self._enter()
+        try:
+            self.ticks += 1
+            time.sleep(0.001)
+        finally:
+            self._running.release()
+
+
+def run_chain(inline: bool, frames: int = 40, sink_work: float = 0.0, sink_period: float = 60.0):
+    ex = ThreadedExecutor(inline=inline, shutdown_timeout_s=2.0)
+    ex.add_node(FakeCamera("camera", params={"frames": frames, "fps": 200.0, "realtime": True}))
+    ex.add_node(Smoother("smoother"))
+    stage = ex.add_node(Stage("stage"))
+    sink = ex.add_node(Sink("sink", params={"work_s": sink_work, "period_s": sink_period}))
+    out: list[int] = []
+    ex.subscribe("/nlos/can_status", lambda m: out.append(m.seq))
+    ex.run(until_sources_done=True, handle_signals=False, duration_s=30)
+    return ex, stage, sink, out
+
+
+def test_a_chain_runs_back_to_back_in_the_thread_of_its_first_processing_node():
+    ex, stage, sink, out = run_chain(inline=True)
+    # camera -> smoother is a queue hand-over (the camera never waits); the rest runs in the smoother's thread
+    assert stage.threads and set(stage.threads) == {"node/smoother"}
+    assert set(sink.threads) == {"node/smoother"}
+    assert out == stage.seqs == sink.seqs  # nothing lost or reordered on the way
+    assert out[-1] == 39  # until_sources_done waited for the last frame's chain
+    assert ex.monitor.node_stats("/stage").calls == len(stage.seqs)  # inline callbacks are timed per node
+
+
+def test_without_inline_every_node_takes_its_messages_in_its_own_thread():
+    _, stage, sink, out = run_chain(inline=False)
+    assert set(stage.threads) == {"node/stage"} and set(sink.threads) == {"node/sink"}
+    assert out[-1] == 39
+
+
+@pytest.mark.parametrize("inline", [True, False])
+def test_a_nodes_callbacks_never_overlap_and_a_busy_node_keeps_its_message_order(inline):
+    # the sink is slower than the frames and has a 3 ms timer: detections reach it inline when it is idle
+    # and through its queue (depth 10) when it is busy, while its own thread runs the timer
+    _, stage, sink, out = run_chain(inline=inline, frames=120, sink_work=0.004, sink_period=0.003)
+    assert stage.overlaps == 0 and sink.overlaps == 0
+    assert sink.ticks > 0 and sink.seqs
+    assert sink.seqs == sorted(set(sink.seqs))  # in order, no duplicates, whichever path each took
+    assert out == sink.seqs
+    if inline:
+        assert "node/smoother" in set(sink.threads)
+
+
+class Fragile(Node):
+    """detection -> can_status; raises on its 3rd message (per incarnation)."""
+
+    starts = 0
+
+    def on_start(self) -> None:
+        Fragile.starts += 1
+        self.n = 0
+        self.pub = self.create_publisher("nlos/can_status")
+        self.create_subscription("nlos/detection", self.on_detection)
+
+    def on_detection(self, msg: Detection) -> None:
+        self.n += 1
+        if self.n == 3:
+            raise RuntimeError(f"fragile at {msg.seq}")
+        self.pub.publish(CanStatus(stamp=msg.stamp, seq=msg.seq))
+
+
+def test_a_node_failing_inline_is_respawned_by_its_own_thread(caplog):
+    Fragile.starts = 0
+    ex = ThreadedExecutor(shutdown_timeout_s=2.0)
+    ex.add_node(FakeCamera("camera", params={"frames": 60, "fps": 200.0, "realtime": True}))
+    ex.add_node(Smoother("smoother"))
+    stage = ex.add_node(Stage("stage"))
+    ex.add_node(Fragile("fragile"), respawn=True, respawn_delay=0.05)
+    out: list[int] = []
+    ex.subscribe("/nlos/can_status", lambda m: out.append(m.seq))
+    ex.run(until_sources_done=True, handle_signals=False, duration_s=30)
+    assert "exception in on_detection" in caplog.text and "respawned" in caplog.text
+    assert Fragile.starts >= 2 and ex.monitor.node_stats("/fragile").respawns >= 1
+    assert stage.seqs[-1] == 59 and out and out[-1] > stage.seqs[2]  # the chain went on after the failure
+    assert np.all(np.diff(out) > 0)
