@@ -5,7 +5,11 @@ Prints (noisy on a shared machine; ratios from one run are the meaningful part):
   nodes, and the cost per delivery;
 - threaded: publish-to-callback latency (median, p99) of one subscriber, and
   the time one publish() takes with a slow subscriber attached (the camera's
-  cost: it must not depend on how slow the subscriber is).
+  cost: it must not depend on how slow the subscriber is);
+- threaded, a camera at 30 fps feeding a chain of 4 nodes that each spend
+  ~1 ms in Python (holding the GIL) and ~1 ms in a GIL-free call: the
+  camera-to-end latency minus the nodes' own (mean, measured) time, with the chain run inline
+  (the default) and with every node taking its messages in its own thread.
 
 Run: python bench/runtime.py
 """
@@ -17,7 +21,7 @@ import time
 
 import numpy as np
 
-from vehicle_nlos.msgs import GroundPatch, Image, Residual
+from vehicle_nlos.msgs import BearingProfile, Detection, GroundPatch, Image, Residual
 from vehicle_nlos.runtime import DeterministicExecutor, Node, SourceNode, ThreadedExecutor
 
 IMG = np.zeros((480, 640), np.uint8)
@@ -106,7 +110,60 @@ def threaded(delay_s: float, label: str) -> None:
           f"max {pub[-1] * 1e6:.0f} us; subscriber saw {len(lat)}/{src.frames} frames")
 
 
+def work(seconds: float) -> None:
+    """Half the time in Python (holds the GIL, like node code), half in a GIL-free call (like OpenCV)."""
+    end = time.perf_counter() + seconds / 2
+    while time.perf_counter() < end:
+        pass
+    time.sleep(seconds / 2)
+
+
+class Chain(Node):
+    """One stage of the chain camera -> patch -> residual -> profile -> detection; ``work_s`` per message."""
+
+    work_s = 0.002
+    STAGES = {"camera/image_raw": ("ground/patch", lambda m: GroundPatch(stamp=m.stamp, seq=m.seq, values=GRID,
+                                                                         mask=MASK, H=np.eye(3))),
+              "ground/patch": ("ground/residual", lambda m: Residual(stamp=m.stamp, seq=m.seq, values=GRID,
+                                                                     mask=MASK)),
+              "ground/residual": ("nlos/profile", lambda m: BearingProfile(stamp=m.stamp, seq=m.seq,
+                                                                           bearings_deg=GRID, x=GRID, std=GRID)),
+              "nlos/profile": ("nlos/detection", lambda m: Detection(stamp=m.stamp, seq=m.seq))}
+
+    def __init__(self, name: str, topic: str) -> None:
+        super().__init__(name)
+        self.topic = topic
+
+    def on_start(self) -> None:
+        out, self.make = self.STAGES[self.topic]
+        self.pub = self.create_publisher(out)
+        self.create_subscription(self.topic, self.on_msg)
+
+    def on_msg(self, m) -> None:
+        work(self.work_s)
+        self.pub.publish(self.make(m))
+
+
+def chain(inline: bool) -> None:
+    Source.frames, Source.period_s = 150, 1 / 30
+    ex = ThreadedExecutor(inline=inline)
+    ex.add_node(Source("camera"))
+    for k, topic in enumerate(Chain.STAGES):
+        ex.add_node(Chain(f"stage{k}", topic))
+    lat: list[float] = []
+    ex.subscribe("/nlos/detection", lambda m: lat.append(time.monotonic() - m.stamp))
+    ex.run(until_sources_done=True, handle_signals=False)
+    busy = sum(ex.monitor.node_stats(f"/stage{k}").mean_s for k in range(len(Chain.STAGES)))  # measured work
+    over = sorted(x - busy for x in lat[15:])
+    print(f"threaded chain of {len(Chain.STAGES)} x {Chain.work_s * 1e3:.0f} ms at 30 fps, "
+          f"{'inline' if inline else 'a thread per node'}: latency minus work median "
+          f"{statistics.median(over) * 1e3:.2f} ms, p99 {over[int(0.99 * (len(over) - 1))] * 1e3:.2f} ms "
+          f"({len(lat)}/{Source.frames} frames)")
+
+
 if __name__ == "__main__":
     deterministic()
     threaded(0.0, "fast subscriber")
     threaded(0.05, "subscriber taking 50 ms")
+    chain(inline=True)
+    chain(inline=False)

@@ -1,4 +1,4 @@
-"""Threaded executor, inline chains: a processing node's output runs on in its thread, node semantics kept."""
+"""Threaded executor: inline chains (a processing node's output runs on in its thread, node semantics kept), gc."""
 
 from __future__ import annotations
 
@@ -110,15 +110,15 @@ def test_without_inline_every_node_takes_its_messages_in_its_own_thread():
 
 @pytest.mark.parametrize("inline", [True, False])
 def test_a_nodes_callbacks_never_overlap_and_a_busy_node_keeps_its_message_order(inline):
-    # the sink is slower than the frames and has a 3 ms timer: detections reach it inline when it is idle
-    # and through its queue (depth 10) when it is busy, while its own thread runs the timer
-    _, stage, sink, out = run_chain(inline=inline, frames=120, sink_work=0.004, sink_period=0.003)
+    # the sink is busy about half the time (1 ms per frame at 200 fps, a 1 ms timer every 3 ms):
+    # detections reach it inline when it is idle and through its queue (depth 10) when it is busy
+    _, stage, sink, out = run_chain(inline=inline, frames=120, sink_work=0.001, sink_period=0.003)
     assert stage.overlaps == 0 and sink.overlaps == 0
     assert sink.ticks > 0 and sink.seqs
     assert sink.seqs == sorted(set(sink.seqs))  # in order, no duplicates, whichever path each took
     assert out == sink.seqs
     if inline:
-        assert "node/smoother" in set(sink.threads)
+        assert set(sink.threads) == {"node/smoother", "node/sink"}  # both paths were taken
 
 
 class Fragile(Node):
@@ -153,3 +153,17 @@ def test_a_node_failing_inline_is_respawned_by_its_own_thread(caplog):
     assert Fragile.starts >= 2 and ex.monitor.node_stats("/fragile").respawns >= 1
     assert stage.seqs[-1] == 59 and out and out[-1] > stage.seqs[2]  # the chain went on after the failure
     assert np.all(np.diff(out) > 0)
+
+
+def test_the_started_graph_is_kept_out_of_the_collectors_scans_until_shutdown():
+    import gc
+
+    ex = ThreadedExecutor()
+    ex.add_node(FakeCamera("camera", params={"frames": 5, "fps": 200.0, "realtime": True}))
+    ex.add_node(Smoother("smoother"))
+    with ex:
+        assert gc.get_freeze_count() > 1000  # modules, node state: no full collection walks over them
+    assert gc.get_freeze_count() == 0  # given back at shutdown
+    plain = ThreadedExecutor(freeze_gc=False)
+    with plain:
+        assert gc.get_freeze_count() == 0

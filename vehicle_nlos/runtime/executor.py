@@ -33,6 +33,7 @@ everything down within ``shutdown_timeout_s``.
 
 from __future__ import annotations
 
+import gc
 import heapq
 import itertools
 import logging
@@ -460,11 +461,13 @@ class ThreadedExecutor(Executor):
     (see the module docstring)."""
 
     def __init__(self, *, shutdown_timeout_s: float = 0.5, stats_period_s: float | None = None,
-                 inline: bool = True) -> None:
+                 inline: bool = True, freeze_gc: bool = True) -> None:
         super().__init__(monitor_clock=time.monotonic)
         self.shutdown_timeout_s = shutdown_timeout_s
         self.stats_period_s = stats_period_s
         self.inline = inline
+        self.freeze_gc = freeze_gc
+        self._frozen = False
         self._stop = threading.Event()
         self._local = threading.local()  # .outbox, .running: publications of callbacks this thread runs
 
@@ -476,9 +479,22 @@ class ThreadedExecutor(Executor):
     # ------------------------------------------------------------ running
 
     def start(self) -> None:
-        """``on_start`` every node in order (errors propagate), then start their threads."""
+        """``on_start`` every node in order (errors propagate), then start their threads.
+
+        With ``freeze_gc`` the objects alive once the nodes have started
+        (modules, arrays, node state: ~50k objects) are moved out of the
+        garbage collector's reach (`gc.freeze`): a full collection over them
+        stops every thread for ~15-25 ms, several camera frames' worth of
+        latency; what the running graph allocates is still collected.
+        ``shutdown()`` gives them back (`gc.unfreeze`).
+        """
         if not self._started:
-            for slot in self._start_all():
+            slots = self._start_all()
+            if self.freeze_gc:
+                gc.collect()
+                gc.freeze()
+                self._frozen = True
+            for slot in slots:
                 self._launch_thread(slot)
 
     def run(self, duration_s: float | None = None, *, until_sources_done: bool = False,
@@ -506,6 +522,9 @@ class ThreadedExecutor(Executor):
 
     def shutdown(self) -> None:
         """Stop every thread (each calls its node's ``on_stop``) within ``shutdown_timeout_s``."""
+        if self._frozen:
+            self._frozen = False
+            gc.unfreeze()
         self._stop.set()
         slots = list(self._slots.values())
         for slot in slots:
