@@ -6,15 +6,20 @@ One run, on the same drive per image size (960x540 and 1280x720 by default):
    (mono8), no graph: the ceiling for replay speed;
 2. full replay frames/s: `vehicle_nlos.replay.replay` of the same drive
    (launch/replay.launch.yaml on the DeterministicExecutor), the ratio to (1),
-   the per-node processing time in ms/frame (the executor's monitor; the
-   source's decode is the remainder) and the peak RSS of the replay;
+   the per-node processing time in ms/frame (the executor's monitor;
+   camera_ingest's is the decode its read-ahead thread did not hide, the
+   remainder is the executor's own) and the peak RSS of the replay;
 3. frame-to-CAN latency on the ThreadedExecutor: the replay graph with
-   camera_ingest replaced by a bench source that decodes the same video and
-   publishes one frame every 1/30 s stamped with CLOCK_MONOTONIC at publish,
-   and can_alert by a subclass that timestamps, after each send returned,
-   (a) every detection taken (the alert state that the next NLOS_ALERT
-   carries; a level change is sent inside this call) and (b) the
-   level-change NLOS_ALERT frames themselves;
+   camera_ingest replaced by a bench source that decodes the same video (in a
+   read-ahead thread, as a camera driver grabs in its own) and publishes one
+   frame every 1/30 s stamped with CLOCK_MONOTONIC at publish, and can_alert
+   by a subclass that timestamps, after each send returned, (a) every
+   detection taken (the alert state that the next NLOS_ALERT carries; a
+   level change is sent inside this call) and (b) the level-change
+   NLOS_ALERT frames themselves; every processing node's message callbacks
+   are timed per frame, so each latency splits into the nodes' own time for
+   that frame and the time it waited (``--compare-queued``: the same with a
+   thread hand-over per node, ``ThreadedExecutor(inline=False)``);
 4. memory flatness: the bench drive looped (its video is a ping-pong of the
    rendered frames, so the loop is seamless) through the deterministic
    executor for 10 minutes of drive time, faster than real time; RSS is
@@ -35,7 +40,9 @@ The machine is shared (2 cores, other jobs running): absolute figures are
 noisy; the ratios measured in this one run are what the targets compare.
 
     python bench/throughput.py [--sizes 960x540,1280x720] [--repeat 2] [--skip-memory] [--skip-latency]
-                               [--latency-s 20] [--memory-minutes 10] [--memory-size 960x540]
+                               [--latency-s 20] [--compare-queued] [--memory-minutes 10] [--memory-size 960x540]
+
+At the end, one summary table with the figures issue 8 names, then the targets.
 
 Run time: decode + replay + 20 s of latency per size, plus the memory run,
 which takes 18000 frames / (replay frames/s): 2.5 min at the 120 frames/s
@@ -47,6 +54,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import hashlib
 import logging
 import os
@@ -283,7 +291,7 @@ class TimedCanAlert(CanAlert):
         from vehicle_nlos.can.alerts import ALERT
 
         self.alert_id = self.logic.codec.frame_id(ALERT)
-        self.det_latency: list[tuple[float, float]] = []  # (frame stamp, s from frame publish to detection taken)
+        self.det_latency: list[tuple[int, float, float]] = []  # (seq, frame stamp, s from publish to taken)
         self.event_latency: list[float] = []  # s from frame publish to its level-change NLOS_ALERT sent
         self.cyclic_age: list[float] = []  # age of the frame behind each periodic NLOS_ALERT when sent
         self._handling: float | None = None
@@ -294,7 +302,7 @@ class TimedCanAlert(CanAlert):
         super().on_detection(msg)
         self._handling = None
         self._last_stamp = msg.stamp
-        self.det_latency.append((msg.stamp, time.monotonic() - msg.stamp))
+        self.det_latency.append((msg.seq, msg.stamp, time.monotonic() - msg.stamp))
 
     def _transmit(self, frame, now: float) -> bool:
         ok = super()._transmit(frame, now)
@@ -329,6 +337,26 @@ def pct(values: list[float], q: float) -> float:
     return v[min(len(v) - 1, int(round(q * (len(v) - 1))))] if v else float("nan")
 
 
+def with_callback_timing(cls: type, work: dict[int, float]) -> type:
+    """A subclass of node class ``cls`` adding the time of each message callback to ``work[msg.seq]``,
+    so a frame's latency splits into the nodes' own time for it and the time it waited."""
+
+    class Timed(cls):
+        def create_subscription(self, topic, callback):
+            @functools.wraps(callback)
+            def timed(msg) -> None:
+                t0 = time.perf_counter()
+                try:
+                    callback(msg)
+                finally:
+                    work[msg.seq] = work.get(msg.seq, 0.0) + time.perf_counter() - t0
+
+            return super().create_subscription(topic, timed)
+
+    Timed.__name__ = Timed.__qualname__ = f"Timed{cls.__name__}"
+    return Timed
+
+
 @dataclasses.dataclass
 class LatencyFigures:
     published: int
@@ -336,6 +364,10 @@ class LatencyFigures:
     p50_ms: float
     p99_ms: float
     max_ms: float
+    work_p50_ms: float  # the nodes' own callback time for one frame
+    work_p99_ms: float
+    wait_p50_ms: float  # latency minus that: queues, thread and GIL hand-overs, the OS scheduler
+    wait_p99_ms: float
     events: list[float]
     cyclic_p50_ms: float
     cyclic_p99_ms: float
@@ -343,23 +375,52 @@ class LatencyFigures:
     dropped: int
 
 
-def latency(drive_yaml: Path, launch_file: Path | None, seconds: float) -> LatencyFigures:
+def latency(drive_yaml: Path, launch_file: Path | None, seconds: float, inline: bool = True) -> LatencyFigures:
     specs = _launch(drive_yaml, launch_file)
     specs = _swap(specs, "camera_ingest", "paced_camera", {"drive": str(drive_yaml), "fps": 30.0,
                                                            "duration_s": seconds})
-    specs = _swap(specs, "can_alert", "timed_can_alert")
-    ex = ThreadedExecutor(shutdown_timeout_s=2.0)
-    build(specs, ex)
+    work: dict[int, float] = {}
+    timed_specs = []
+    for spec in specs:
+        cls = registry.resolve(spec.pkg, spec.exec)
+        if not issubclass(cls, SourceNode):
+            exec_name = f"timed_{spec.exec}"
+            registry.register_node(BENCH_PKG, exec_name, with_callback_timing(
+                TimedCanAlert if spec.name == "can_alert" else cls, work))
+            spec = dataclasses.replace(spec, pkg=BENCH_PKG, exec=exec_name)
+        timed_specs.append(spec)
+    ex = ThreadedExecutor(shutdown_timeout_s=2.0, inline=inline)
+    build(timed_specs, ex)
     ex.run(until_sources_done=True, handle_signals=False, duration_s=seconds * 3 + 10)
     cam = next(n for n in ex.nodes if isinstance(n, PacedCamera))
     can_node = next(n for n in ex.nodes if isinstance(n, TimedCanAlert))
     t_start = cam.t0 + WARMUP_S
-    lat = [dt for stamp, dt in can_node.det_latency if stamp >= t_start]
+    kept = [(seq, dt) for seq, stamp, dt in can_node.det_latency if stamp >= t_start]
+    lat = [dt for _, dt in kept]
+    own = [work.get(seq, 0.0) for seq, _ in kept]
+    wait = [dt - w for (_, dt), w in zip(kept, own)]
     dropped = sum(ex.topic_stats(t).dropped for t in ex.monitor.topics())
-    return LatencyFigures(cam.seq, len(can_node.det_latency), pct(lat, 0.5) * 1e3, pct(lat, 0.99) * 1e3,
-                          max(lat, default=float("nan")) * 1e3, [e * 1e3 for e in can_node.event_latency],
-                          pct(can_node.cyclic_age, 0.5) * 1e3, pct(can_node.cyclic_age, 0.99) * 1e3, cam.late,
+    ms = 1e3
+    return LatencyFigures(cam.seq, len(can_node.det_latency), pct(lat, 0.5) * ms, pct(lat, 0.99) * ms,
+                          max(lat, default=float("nan")) * ms, pct(own, 0.5) * ms, pct(own, 0.99) * ms,
+                          pct(wait, 0.5) * ms, pct(wait, 0.99) * ms, [e * ms for e in can_node.event_latency],
+                          pct(can_node.cyclic_age, 0.5) * ms, pct(can_node.cyclic_age, 0.99) * ms, cam.late,
                           dropped)
+
+
+def print_latency(lat: LatencyFigures, seconds: float, label: str) -> None:
+    print(f"  threaded executor ({label}), camera at 30 fps for {seconds:.0f} s ({lat.published} frames "
+          f"published, {lat.detections} detections reached can_alert, {lat.dropped} dropped by keep-last "
+          f"queues, {lat.late_ticks} late ticks):")
+    print(f"    frame publish -> detection taken by can_alert (the alert state the next NLOS_ALERT sends; "
+          f"first {WARMUP_S:.0f} s left out): p50 {lat.p50_ms:.1f} ms, p99 {lat.p99_ms:.1f} ms, "
+          f"max {lat.max_ms:.1f} ms")
+    print(f"      = the nodes' own time for the frame  p50 {lat.work_p50_ms:5.1f} ms, p99 {lat.work_p99_ms:5.1f} ms")
+    print(f"      + waiting (queues, hand-overs, CPU)  p50 {lat.wait_p50_ms:5.1f} ms, p99 {lat.wait_p99_ms:5.1f} ms")
+    ev = ", ".join(f"{e:.1f}" for e in lat.events) or "none"
+    print(f"    frame publish -> level-change NLOS_ALERT sent (sent at once): {len(lat.events)} frames: {ev} ms")
+    print(f"    periodic NLOS_ALERT (10 Hz cycle): age of its frame when sent p50 {lat.cyclic_p50_ms:.1f} ms, "
+          f"p99 {lat.cyclic_p99_ms:.1f} ms (bounded by the 100 ms cycle + the above)")
 
 
 # ====================================================================== 4. memory flatness
@@ -426,6 +487,35 @@ def verdict(ok: bool) -> str:
     return "PASS" if ok else "FAIL"
 
 
+@dataclasses.dataclass
+class SizeFigures:
+    """One image size's row of the summary."""
+
+    size: str
+    decode_fps: float
+    replay_fps: float
+    peak_rss_mb: float
+    latency: LatencyFigures | None = None
+
+    @property
+    def ratio(self) -> float:
+        return self.replay_fps / self.decode_fps
+
+
+def print_summary(rows: list[SizeFigures], memory_line: str | None) -> None:
+    print("summary (issue 8's figures; noisy: 2 cores shared with other jobs)")
+    print(f"  {'size':<10} {'decode-only':>11} {'full replay':>11} {'ratio':>6} {'x real':>6} {'peak RSS':>9}"
+          f"   {'frame-to-CAN latency p50 / p99 (nodes own p99)':<40}")
+    for r in rows:
+        lat = (f"{r.latency.p50_ms:6.1f} / {r.latency.p99_ms:5.1f} ms ({r.latency.work_p99_ms:.1f} ms)"
+               if r.latency else "not measured")
+        print(f"  {r.size:<10} {r.decode_fps:7.1f} f/s {r.replay_fps:7.1f} f/s {r.ratio:6.2f} {r.replay_fps / 30:6.1f}"
+              f" {r.peak_rss_mb:6.0f} MB   {lat}")
+    if memory_line:
+        print(f"  {memory_line}")
+    print()
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sizes", default="960x540,1280x720", help="comma-separated WxH (default: %(default)s)")
@@ -434,13 +524,14 @@ def main() -> int:
     ap.add_argument("--skip-latency", action="store_true", help="no threaded-executor latency run")
     ap.add_argument("--skip-memory", action="store_true", help="no 10-minute looped memory run")
     ap.add_argument("--latency-s", type=float, default=20.0, help="seconds of 30 fps frames per size")
+    ap.add_argument("--compare-queued", action="store_true",
+                    help="also measure the latency with every node taking its messages in its own thread")
     ap.add_argument("--memory-minutes", type=float, default=10.0, help="drive minutes of the looped run")
     ap.add_argument("--memory-size", default="960x540", help="image size of the looped run")
     ap.add_argument("--launch", type=Path, help="graph to run (default: the replay command's launch file)")
     args = ap.parse_args()
     logging.basicConfig(level=logging.WARNING)
     registry.register_node(BENCH_PKG, "paced_camera", PacedCamera)
-    registry.register_node(BENCH_PKG, "timed_can_alert", TimedCanAlert)
     registry.register_node(BENCH_PKG, "looped_drive", LoopedDrive)
     sizes = [tuple(map(int, s.split("x"))) for s in args.sizes.split(",") if s]
     print(f"bench/throughput.py: scenario {SCENARIO.name}, {UNIQUE_S:.0f} s from t={WINDOW_START_S} s rendered "
@@ -450,51 +541,48 @@ def main() -> int:
           "those of the best replay; the ratios from this one run are what the targets compare\n")
     drives = {s: bench_drive(*s) for s in sizes}
     verdicts: list[tuple[str, bool]] = []
+    rows: list[SizeFigures] = []
     for (w, h), drive_yaml in drives.items():
         dec_fps, dec_cpu_fps, n = max(decode_only(drive_yaml) for _ in range(args.repeat))
         rep = max((full_replay(drive_yaml, args.launch) for _ in range(args.repeat)), key=lambda r: r.fps)
-        ratio, cpu_ratio = rep.fps / dec_fps, rep.cpu_fps / dec_cpu_fps
+        row = SizeFigures(f"{w}x{h}", dec_fps, rep.fps, rep.peak_rss_mb)
+        rows.append(row)
+        cpu_ratio = rep.cpu_fps / dec_cpu_fps
         print(f"== {w}x{h}, {n} frames ({n / 30:.0f} s of drive), {drive_yaml.parent}")
         print(f"  decode only (camera source, mono8): {dec_fps:7.1f} frames/s   ({dec_cpu_fps:6.1f} per CPU-s)")
         print(f"  full replay:                        {rep.fps:7.1f} frames/s   ({rep.cpu_fps:6.1f} per CPU-s)"
               f" = {rep.fps / 30:.1f}x real time")
-        print(f"  full replay / decode-only:          {ratio:7.2f}            ({cpu_ratio:6.2f} in CPU time)")
+        print(f"  full replay / decode-only:          {row.ratio:7.2f}            ({cpu_ratio:6.2f} in CPU time)")
         if not args.skip_blas_check:
             one = replay_fps_single_blas_thread(drive_yaml, args.launch)
             print(f"  full replay, OPENBLAS_NUM_THREADS=1:  {one:7.1f} frames/s   (= {one / rep.fps:.2f} x the "
                   f"default; diagnostic, not used for the targets)")
         print(f"  alerts: {', '.join(rep.alerts) or 'none'}")
-        print("  per-node time (ms/frame):")
+        print("  per-node time in the replay (ms/frame; /camera_ingest: the decode the read-ahead did not hide):")
         total_ms = 1e3 * rep.wall_s / max(rep.frames, 1)
         for node, ms in sorted(rep.node_ms.items(), key=lambda kv: -kv[1]):
             print(f"    {node:<24} {ms:7.2f}   {ms / total_ms:5.1%}")
         rest = total_ms - sum(rep.node_ms.values())
-        print(f"    {'(decode + executor)':<24} {rest:7.2f}   {rest / total_ms:5.1%}")
+        print(f"    {'(executor, observers)':<24} {rest:7.2f}   {rest / total_ms:5.1%}")
         print(f"    {'total':<24} {total_ms:7.2f}")
         print(f"  peak RSS during the replay: {rep.peak_rss_mb:.0f} MB (process before it: {rep.base_rss_mb:.0f} MB)")
-        verdicts.append((f"{w}x{h}: full replay >= {TARGET_RATIO} x decode-only ({ratio:.2f})",
-                         ratio >= TARGET_RATIO))
+        verdicts.append((f"{w}x{h}: full replay >= {TARGET_RATIO} x decode-only ({row.ratio:.2f})",
+                         row.ratio >= TARGET_RATIO))
         if (w, h) == (960, 540):
             verdicts.append((f"960x540: full replay >= {TARGET_FPS_960:.0f} frames/s ({rep.fps:.0f}, "
                              f"{rep.fps / TARGET_FPS_960:.2f} x target)", rep.fps >= TARGET_FPS_960))
         if not args.skip_latency:
-            lat = latency(drive_yaml, args.launch, args.latency_s)
-            print(f"  threaded executor, camera at 30 fps for {args.latency_s:.0f} s ({lat.published} frames "
-                  f"published, {lat.detections} detections reached can_alert, {lat.dropped} dropped by keep-last "
-                  f"queues, {lat.late_ticks} late ticks):")
-            print(f"    frame publish -> detection taken by can_alert (alert state the next NLOS_ALERT sends; "
-                  f"first {WARMUP_S:.0f} s left out): p50 {lat.p50_ms:.1f} ms, p99 {lat.p99_ms:.1f} ms, "
-                  f"max {lat.max_ms:.1f} ms")
-            ev = ", ".join(f"{e:.1f}" for e in lat.events) or "none"
-            print(f"    frame publish -> level-change NLOS_ALERT sent (sent at once): {len(lat.events)} "
-                  f"frames: {ev} ms")
-            print(f"    periodic NLOS_ALERT (10 Hz cycle): age of its frame when sent p50 {lat.cyclic_p50_ms:.1f} ms, "
-                  f"p99 {lat.cyclic_p99_ms:.1f} ms (bounded by the 100 ms cycle + the above)")
+            lat = row.latency = latency(drive_yaml, args.launch, args.latency_s)
+            print_latency(lat, args.latency_s, "chains inline, the default")
+            if args.compare_queued:
+                print_latency(latency(drive_yaml, args.launch, args.latency_s, inline=False), args.latency_s,
+                              "inline=False: a queue and a thread hand-over per node")
             worst = max([lat.p99_ms, *lat.events])
             verdicts.append((f"{w}x{h}: frame-to-CAN p99 < {TARGET_P99_MS:.0f} ms (p99 {lat.p99_ms:.1f} ms, "
                              f"level-change sends max {max(lat.events, default=float('nan')):.1f} ms; "
                              f"{worst / TARGET_P99_MS:.2f} x target)", worst < TARGET_P99_MS))
         print()
+    memory_line = None
     if not args.skip_memory:
         w, h = map(int, args.memory_size.split("x"))
         drive_yaml = drives.get((w, h)) or bench_drive(w, h)
@@ -511,10 +599,13 @@ def main() -> int:
         if len(src.rss_mb) >= 2:
             first, last = src.rss_mb[0][1], src.rss_mb[-1][1]
             growth = last / first - 1
+            memory_line = (f"memory, {w}x{h} looped: RSS {first:.0f} MB at minute {src.rss_mb[0][0]:.0f}, "
+                           f"{last:.0f} MB at minute {src.rss_mb[-1][0]:.0f} ({growth:+.1%})")
             verdicts.append((f"memory flat within {TARGET_MEM:.0%} between minute {src.rss_mb[0][0]:.0f} and "
                              f"{src.rss_mb[-1][0]:.0f} ({first:.0f} -> {last:.0f} MB, {growth:+.1%})",
                              abs(growth) <= TARGET_MEM))
         print()
+    print_summary(rows, memory_line)
     print("targets:")
     for text, ok in verdicts:
         print(f"  {verdict(ok)}  {text}")

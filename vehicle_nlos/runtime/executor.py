@@ -330,7 +330,7 @@ class DeterministicExecutor(Executor):
         node = slot.node
         self._polling, self._polled = node, []
         try:
-            more = self._invoke(slot, node.poll, timed=False)
+            more = self._invoke(slot, node.poll)  # timed: in replay, the decode not hidden by read-ahead
         finally:
             self._polling = None
         if more is False and slot.node is node:
@@ -431,8 +431,8 @@ class DeterministicExecutor(Executor):
         finally:
             self._draining = False
 
-    def _invoke(self, slot: _Slot, fn: Callable[..., Any], *args: Any, timed: bool = True) -> Any:
-        """Run one callback of the slot's node (``timed=False``: not counted in processing time)."""
+    def _invoke(self, slot: _Slot, fn: Callable[..., Any], *args: Any) -> Any:
+        """Run one callback (or poll) of the slot's node, counted in its processing time."""
         node = slot.node
         t0 = time.perf_counter()
         try:
@@ -449,7 +449,7 @@ class DeterministicExecutor(Executor):
             self._rebuild(slot).on_start()
             return True
         finally:
-            if timed and not slot.internal:
+            if not slot.internal:
                 self.monitor.record_call(node.fqn, time.perf_counter() - t0)
 
 
