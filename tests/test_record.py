@@ -47,3 +47,13 @@ def test_to_jsonable_converts_arrays_enums_and_nan() -> None:
     data = to_jsonable(prof)
     assert data["x"] == [1.0, None] and data["std"] == [1.0, 1.0]
     assert json.dumps(data, allow_nan=False)
+
+
+def test_to_jsonable_arrays_keep_shape_and_python_types() -> None:
+    grid = np.array([[1.5, np.inf], [-np.inf, np.nan]], np.float32)
+    assert to_jsonable(grid) == [[1.5, None], [None, None]]
+    assert to_jsonable(np.arange(4, dtype=np.int16).reshape(2, 2)) == [[0, 1], [2, 3]]
+    assert to_jsonable(np.array([True, False])) == [True, False]
+    values = to_jsonable(np.linspace(0, 1, 5, dtype=np.float32))
+    assert all(type(v) is float for v in values) and values[1] == float(np.float32(0.25))
+    assert json.dumps(to_jsonable({"g": grid}), allow_nan=False) == '{"g": [[1.5, null], [null, null]]}'

@@ -31,7 +31,16 @@ def to_jsonable(value: Any) -> Any:
         return {f.name: to_jsonable(getattr(value, f.name)) for f in dataclasses.fields(value)}
     if isinstance(value, enum.Enum):
         return value.name if not isinstance(value, enum.Flag) else int(value)
-    if isinstance(value, np.ndarray):
+    if isinstance(value, np.ndarray):  # whole-array conversion: profiles and grids have thousands of numbers
+        if value.dtype.kind in "biu":
+            return value.tolist()
+        if value.dtype.kind == "f":
+            finite = np.isfinite(value)
+            if finite.all():
+                return value.tolist()
+            out = value.astype(object)
+            out[~finite] = None
+            return out.tolist()
         return to_jsonable(value.tolist())
     if isinstance(value, (list, tuple)):
         return [to_jsonable(v) for v in value]
