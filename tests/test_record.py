@@ -56,4 +56,4 @@ def test_to_jsonable_arrays_keep_shape_and_python_types() -> None:
     assert to_jsonable(np.array([True, False])) == [True, False]
     values = to_jsonable(np.linspace(0, 1, 5, dtype=np.float32))
     assert all(type(v) is float for v in values) and values[1] == float(np.float32(0.25))
-    assert json.dumps(to_jsonable({"g": grid}), allow_nan=False) == '{"g": [[1.5, null], [null, null]]}'
+    assert json.dumps(to_jsonable([grid]), allow_nan=False) == "[[[1.5, null], [null, null]]]"
