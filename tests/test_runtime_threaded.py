@@ -44,7 +44,8 @@ def test_timers_run_on_the_live_clock_and_stats_are_printable():
 def test_respawn_after_a_node_raises(caplog):
     Crasher.starts = 0
     ex = ThreadedExecutor()
-    ex.add_node(FakeCamera("camera", params={"frames": 40, "fps": 200.0, "realtime": True}))
+    # 100 frames over 0.5 s: even a subscriber starved by a busy machine (keep-last 1) sees 3 of them
+    ex.add_node(FakeCamera("camera", params={"frames": 100, "fps": 200.0, "realtime": True}))
     ex.add_node(Crasher("crasher", params={"crash_at": 3}), respawn=True, respawn_delay=0.01)
     out = []
     ex.subscribe("/nlos/can_status", lambda m: out.append(m.seq))
