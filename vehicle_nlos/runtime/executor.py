@@ -21,14 +21,17 @@ processing node publishes is delivered when its callback has returned, in
 the same thread, to every subscriber that is idle with nothing queued (its
 publications follow, breadth-first): a chain of nodes thus runs back to
 back in one thread, with no thread hand-over, GIL hand-over or queueing per
-stage, which is what the frame-to-CAN latency is made of. A subscriber that
-is busy gets the message in its keep-last queue instead, for its own thread
-(``inline=False``: always so). Timers and ``now()`` run on CLOCK_MONOTONIC,
-the live cameras' clock; a timer fires in its node's thread when the node is
-free. An exception in a callback is logged with the node's name; a node with
-``respawn=True`` is re-created by its own thread after ``respawn_delay`` s,
-any other node is stopped. ``run()`` returns on SIGINT or SIGTERM and shuts
-everything down within ``shutdown_timeout_s``.
+stage (bench/throughput.py splits the frame-to-CAN latency into the nodes'
+own time and this waiting). A subscriber that is busy gets the message in its
+keep-last queue instead, for its own thread (``inline=False``: always so).
+``start()`` also takes the started graph out of the garbage collector's full
+scans (``freeze_gc``), which would stop every thread for tens of ms. Timers
+and ``now()`` run on CLOCK_MONOTONIC, the live cameras' clock; a timer fires
+in its node's thread when the node is free. An exception in a callback is
+logged with the node's name; a node with ``respawn=True`` is re-created by
+its own thread after ``respawn_delay`` s, any other node is stopped.
+``run()`` returns on SIGINT or SIGTERM and shuts everything down within
+``shutdown_timeout_s``.
 """
 
 from __future__ import annotations

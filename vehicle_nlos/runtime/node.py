@@ -4,8 +4,9 @@ A node declares its parameters in the class attribute ``PARAMS``, is built
 with a name, namespace, parameter values and remaps (by a launch file or by
 hand), and is added to an executor, which calls ``on_start`` (create
 publishers, subscriptions and timers there) and later ``on_stop``. The
-executor calls every callback of one node from one thread at a time, so node
-code needs no locks.
+executor never runs two callbacks of one node at once, so node code needs no
+locks (the threaded executor may run them in different threads: a chain of
+nodes runs in the thread of the node that started it).
 
 Do not override ``__init__``: put set-up in ``on_start`` (the executor
 re-creates a node with the same constructor arguments when it respawns it).
