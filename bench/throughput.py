@@ -438,7 +438,7 @@ class LoopedDrive(SourceNode):
     def on_start(self) -> None:
         self.pub = self.create_publisher("camera/image_raw")
         self.drive = drive_format.load(self.param("drive"))
-        self.src = source_for_drive(self.drive, encoding="mono8")
+        self.src = ReadAhead(source_for_drive(self.drive, encoding="mono8"))  # as camera_ingest reads files
         self.src.open()
         self.n = int(self.param("minutes") * 60 * self.drive.fps)
         self.k = 0

@@ -90,6 +90,15 @@ def test_rate_monitor_follows_drive_time():
     assert not [m for t, _, m in log if t == "/nlos/can_status"][-1].valid
 
 
+def test_processing_time_counts_every_callback_and_the_sources_polls():
+    ex, _ = _graph(frames=12, fps=30.0)
+    ex.run()
+    cam = ex.monitor.node_stats("/camera")
+    assert cam.calls == 13  # 12 frames and the poll that found the end: in replay, the decode
+    assert ex.monitor.node_stats("/smoother").calls == 12
+    assert "/camera" in ex.report() and "_observer" not in ex.report()
+
+
 def test_topic_goes_dead_when_the_stream_stops():
     ex = DeterministicExecutor()
     ex.add_node(Reporter("reporter", params={"period_s": 0.1}))
