@@ -60,6 +60,8 @@ if TYPE_CHECKING:
     from vehicle_nlos.runtime.launch import NodeSpec
 
 log = logging.getLogger("vehicle_nlos.runtime")
+_IDLE_CHECK_S = 0.02  # threaded run(until_sources_done=True): how often the graph is checked for idleness
+_WAKE_MAX_S = 1.0  # threaded run(): longest sleep of the calling thread between its checks
 
 
 class _Entry:
@@ -509,7 +511,7 @@ class ThreadedExecutor(Executor):
         t_end = None if duration_s is None else time.monotonic() + duration_s
         next_stats = None if self.stats_period_s is None else time.monotonic() + self.stats_period_s
         try:
-            while not self._stop.wait(0.02):
+            while True:  # sleeps until the next thing to do: no 50 Hz wake-ups taking the GIL live
                 now = time.monotonic()
                 if t_end is not None and now >= t_end:
                     break
@@ -518,6 +520,9 @@ class ThreadedExecutor(Executor):
                 if next_stats is not None and now >= next_stats:
                     log.info("statistics:\n%s", self.report())
                     next_stats = now + self.stats_period_s
+                wake = [d - now for d in (t_end, next_stats) if d is not None]
+                if self._stop.wait(min([*wake, _IDLE_CHECK_S if until_sources_done else _WAKE_MAX_S])):
+                    break
         finally:
             for sig, handler in restore.items():
                 signal.signal(sig, handler)
