@@ -11,6 +11,8 @@ everything else.
 
 `source_for_drive` picks the source for a recorded drive from its ``video:``
 and ``topic:`` (drive-format.md): a bag, a folder of images or a video file.
+`vehicle_nlos.camera.readahead.ReadAhead` wraps a file source to decode a few
+frames ahead in a thread (camera_ingest does so in replay).
 """
 
 from __future__ import annotations
