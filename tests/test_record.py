@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import json
+import threading
 from pathlib import Path
 
 import numpy as np
+import pytest
 from mcap.reader import make_reader
 
 from vehicle_nlos import msgs
@@ -57,3 +59,40 @@ def test_to_jsonable_arrays_keep_shape_and_python_types() -> None:
     values = to_jsonable(np.linspace(0, 1, 5, dtype=np.float32))
     assert all(type(v) is float for v in values) and values[1] == float(np.float32(0.25))
     assert json.dumps(to_jsonable([grid]), allow_nan=False) == "[[[1.5, null], [null, null]]]"
+
+
+def _feed(rec: Recording, frames: list[np.ndarray]) -> None:
+    for k, frame in enumerate(frames):
+        t = k / 30
+        values = (frame[:12, :16].astype(np.float32) - 100.0) / 7.0
+        patch = msgs.GroundPatch(stamp=t, seq=k, values=values, mask=values > -10, H=np.eye(3))
+        rec.message("/camera/image_raw", msgs.Image(stamp=t, seq=k, image=frame, encoding="mono8"))
+        rec.message("/ground/patch", patch)
+        rec.message("/nlos/profile", msgs.BearingProfile(stamp=t, seq=k, bearings_deg=np.arange(4.0),
+                                                         x=values[0, :4], std=np.ones(4)))
+        frame[:] = 0  # the publisher reuses its buffers once the message is out:
+        values[:] = np.nan  # what was recorded must be what was published
+
+
+def test_a_background_recording_is_the_same_file_and_snapshots_what_it_was_given(tmp_path: Path) -> None:
+    rng = np.random.default_rng(3)
+    frames = [rng.integers(0, 256, (48, 64), dtype=np.uint8) for _ in range(12)]
+    here = Recording(tmp_path / "here.mcap", camera_every=2)
+    _feed(here, [f.copy() for f in frames])
+    here.close()
+    behind = Recording(tmp_path / "behind.mcap", camera_every=2, background=True, backlog=3)
+    _feed(behind, [f.copy() for f in frames])
+    behind.close()
+    assert (tmp_path / "behind.mcap").read_bytes() == (tmp_path / "here.mcap").read_bytes()
+    assert not any(t.name.startswith("recording") for t in threading.enumerate())
+    profiles = [json.loads(r[3]) for r in read(tmp_path / "behind.mcap") if r[0] == "/nlos/profile"]
+    assert profiles[0]["x"] == [float(v) for v in (frames[0][0, :4].astype(np.float32) - 100.0) / 7.0]
+
+
+def test_a_failure_in_the_writer_thread_is_raised_by_close(tmp_path: Path) -> None:
+    rec = Recording(tmp_path / "bad.mcap", background=True)
+    bad = msgs.GroundPatch(stamp=0.0, seq=0, values=np.ones((3, 4), np.float32), mask=np.ones((2, 2), bool),
+                           H=np.eye(3))  # a mask that does not fit the grid
+    rec.message("/ground/patch", bad)
+    with pytest.raises(RuntimeError, match="writer failed"):
+        rec.close()

@@ -6,6 +6,13 @@ other logged topic as a JSON channel (numbers and arrays, for plots). Log
 times are the messages' stamps (drive time in replay), so the recording lines
 up with the drive and with the CAN log. The recording uses its own
 `foxglove.Context`: nothing is sent anywhere but the file.
+
+With ``background=True`` the encoding (JPEG, PNG, the patch's contrast
+stretch) and the writing happen in one writer thread, in the order the
+messages came, so a replay's second core does them while the graph works on
+the next frame and the file is byte for byte the same. What the writer needs
+is copied or serialised in the caller's thread first, so a node that reuses
+its arrays after publishing cannot change what is recorded.
 """
 
 from __future__ import annotations
@@ -13,6 +20,9 @@ from __future__ import annotations
 import dataclasses
 import enum
 import json
+import queue
+import threading
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -75,9 +85,10 @@ def patch_picture(patch: msgs.GroundPatch) -> np.ndarray | None:
 
 
 class Recording:
-    """Write messages into one MCAP file; close() finishes it."""
+    """Write messages into one MCAP file; close() finishes it (and re-raises a writer thread's error)."""
 
-    def __init__(self, path: str | Path, camera_every: int = 5, jpeg_quality: int = 80) -> None:
+    def __init__(self, path: str | Path, camera_every: int = 5, jpeg_quality: int = 80, *,
+                 background: bool = False, backlog: int = 64) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.camera_every = max(1, camera_every)
@@ -87,6 +98,33 @@ class Recording:
         self._images: dict[str, CompressedImageChannel] = {}
         self._json: dict[str, foxglove.Channel] = {}
         self._frames = 0
+        self._jobs: queue.Queue[Callable[[], None] | None] | None = None
+        self._error: BaseException | None = None
+        self._thread: threading.Thread | None = None
+        if background:
+            self._jobs = queue.Queue(maxsize=backlog)  # a full backlog makes the caller wait: nothing is lost
+            self._thread = threading.Thread(target=self._work, name=f"recording {self.path.name}", daemon=True)
+            self._thread.start()
+
+    # ------------------------------------------------------------ writer side
+
+    def _do(self, job: Callable[[], None]) -> None:
+        """Run ``job`` now, or queue it for the writer thread (in order)."""
+        if self._jobs is None:
+            job()
+            return
+        if self._error is not None:
+            raise RuntimeError(f"{self.path}: the recording's writer failed") from self._error
+        self._jobs.put(job)
+
+    def _work(self) -> None:
+        assert self._jobs is not None
+        while (job := self._jobs.get()) is not None:
+            if self._error is None:
+                try:
+                    job()
+                except BaseException as exc:  # reported by the next message() or close()
+                    self._error = exc
 
     def _image_channel(self, topic: str) -> CompressedImageChannel:
         if topic not in self._images:
@@ -101,26 +139,39 @@ class Recording:
                 CompressedImage(timestamp=_timestamp(stamp), frame_id=frame_id, data=data.tobytes(), format=fmt),
                 log_time=_nanos(stamp))
 
-    def image(self, topic: str, msg: msgs.Image) -> None:
-        """A camera frame; only every ``camera_every``-th is kept."""
-        self._frames += 1
-        if (self._frames - 1) % self.camera_every == 0 and msg.valid:
-            self._log_picture(topic, msg.stamp, msg.image, "jpeg", msg.frame_id)
-
-    def patch(self, topic: str, msg: msgs.GroundPatch) -> None:
-        pic = patch_picture(msg)
+    def _log_patch(self, topic: str, patch: msgs.GroundPatch) -> None:
+        pic = patch_picture(patch)
         if pic is not None:
-            self._log_picture(topic, msg.stamp, pic, "png", "corner")
-        self.json(topic + "/quality", msg.stamp, {"valid": msg.valid, "n_pixels": msg.n_pixels,
-                                                 "quality": to_jsonable(msg.quality)})
+            self._log_picture(topic, patch.stamp, pic, "png", "corner")
 
-    def json(self, topic: str, stamp: float, data: Any) -> None:
-        """Any data as a JSON message on a schemaless-JSON channel."""
+    def _log_json(self, topic: str, stamp: float, payload: bytes) -> None:
         if topic not in self._json:
             schema = foxglove.Schema(name=topic.strip("/").replace("/", "."), encoding="jsonschema",
                                      data=json.dumps({"type": "object"}).encode())
             self._json[topic] = foxglove.Channel(topic, schema=schema, message_encoding="json", context=self._ctx)
-        self._json[topic].log(json.dumps(to_jsonable(data), allow_nan=False).encode(), log_time=_nanos(stamp))
+        self._json[topic].log(payload, log_time=_nanos(stamp))
+
+    # ------------------------------------------------------------ caller side
+
+    def image(self, topic: str, msg: msgs.Image) -> None:
+        """A camera frame; only every ``camera_every``-th is kept."""
+        self._frames += 1
+        if (self._frames - 1) % self.camera_every == 0 and msg.valid:
+            image = msg.image.copy() if self._jobs is not None else msg.image
+            self._do(lambda: self._log_picture(topic, msg.stamp, image, "jpeg", msg.frame_id))
+
+    def patch(self, topic: str, msg: msgs.GroundPatch) -> None:
+        """The ground patch as a picture, and its quality as JSON."""
+        if self._jobs is not None:
+            msg = dataclasses.replace(msg, values=np.array(msg.values), mask=np.array(msg.mask))
+        self._do(lambda: self._log_patch(topic, msg))
+        self.json(topic + "/quality", msg.stamp, {"valid": msg.valid, "n_pixels": msg.n_pixels,
+                                                 "quality": to_jsonable(msg.quality)})
+
+    def json(self, topic: str, stamp: float, data: Any) -> None:
+        """Any data as a JSON message on a schemaless-JSON channel (serialised at once)."""
+        payload = json.dumps(to_jsonable(data), allow_nan=False).encode()
+        self._do(lambda: self._log_json(topic, stamp, payload))
 
     def message(self, topic: str, msg: msgs.Message) -> None:
         """Dispatch a message to its natural channel type."""
@@ -132,4 +183,11 @@ class Recording:
             self.json(topic, msg.stamp, msg)
 
     def close(self) -> None:
+        """Write what is queued, finish the file; a writer thread's error is raised here."""
+        if self._jobs is not None and self._thread is not None:
+            self._jobs.put(None)
+            self._thread.join()
+            self._jobs, self._thread = None, None
         self._writer.close()
+        if self._error is not None:
+            raise RuntimeError(f"{self.path}: the recording's writer failed") from self._error
