@@ -19,7 +19,9 @@ One run, on the same drive per image size (960x540 and 1280x720 by default):
    NLOS_ALERT frames themselves; every processing node's message callbacks
    are timed per frame, so each latency splits into the nodes' own time for
    that frame and the time it waited (``--compare-queued``: the same with a
-   thread hand-over per node, ``ThreadedExecutor(inline=False)``);
+   thread hand-over per node, ``ThreadedExecutor(inline=False)``;
+   ``--compare-predecoded``: the same with the camera's frames decoded before
+   the run, i.e. without the host decoding beside the graph, as with DepthAI);
 4. memory flatness: the bench drive looped (its video is a ping-pong of the
    rendered frames, so the loop is seamless) through the deterministic
    executor for 10 minutes of drive time, faster than real time; RSS is
@@ -40,7 +42,8 @@ The machine is shared (2 cores, other jobs running): absolute figures are
 noisy; the ratios measured in this one run are what the targets compare.
 
     python bench/throughput.py [--sizes 960x540,1280x720] [--repeat 2] [--skip-memory] [--skip-latency]
-                               [--latency-s 20] [--compare-queued] [--memory-minutes 10] [--memory-size 960x540]
+                               [--latency-s 20] [--compare-queued] [--compare-predecoded]
+                               [--memory-minutes 10] [--memory-size 960x540]
 
 At the end, one summary table with the figures issue 8 names, then the targets.
 
@@ -235,16 +238,19 @@ def replay_fps_single_blas_thread(drive_yaml: Path, launch_file: Path | None) ->
 
 
 class PacedCamera(SourceNode):
-    """Bench source: decodes a drive's video (looping) and publishes one frame per 1/fps s of wall time,
-    stamped with CLOCK_MONOTONIC at publish (the live cameras' clock), like a camera driver would.
+    """Bench source: plays a drive's video (looping) at one frame per 1/fps s of wall time, stamped with
+    CLOCK_MONOTONIC at publish (the live cameras' clock), like a camera driver would.
 
-    The video is decoded in a read-ahead thread (as a V4L2 or DepthAI driver grabs in its own thread),
-    so the frame is ready at its tick and the publish time is the frame's arrival."""
+    ``predecoded_s`` 0: the video is decoded while the graph runs, in a read-ahead thread (as a V4L2
+    driver decodes MJPG in its grabber thread), so the frame is ready at its tick. ``predecoded_s`` > 0:
+    that many seconds of frames are decoded before the run and played back and forth (as a DepthAI
+    camera hands over frames its own chip made): the graph's latency without the host decoding."""
 
     PARAMS = {
         "drive": Param("", "drive.yaml whose video is played"),
         "fps": Param(30.0, "publish rate (frames/s)", min=1.0, max=1000.0),
         "duration_s": Param(20.0, "stop after this many seconds", min=0.1),
+        "predecoded_s": Param(0.0, "decode this many seconds up front and loop them (0: decode live)", min=0.0),
     }
 
     def on_start(self) -> None:
@@ -252,20 +258,34 @@ class PacedCamera(SourceNode):
         self.drive = drive_format.load(self.param("drive"))
         self.src = ReadAhead(source_for_drive(self.drive, encoding="mono8"), depth=2)
         self.src.open()
+        self.frames = []
+        if self.param("predecoded_s"):
+            count = int(self.param("predecoded_s") * self.drive.fps)
+            while len(self.frames) < count and (frame := self.src.read()) is not None:
+                self.frames.append(frame)
+            self.src.close()
         self.period = 1.0 / self.param("fps")
         self.n = int(self.param("duration_s") * self.param("fps"))
         self.seq = 0
         self.t0: float | None = None
         self.late = 0  # ticks missed because decoding + publishing took longer than a period
 
-    def poll(self) -> bool:
-        if self.seq >= self.n:
-            return False
+    def _next_frame(self):
+        if self.frames:  # back and forth, as pingpong() orders the bench video
+            n = len(self.frames)
+            k = self.seq % max(2 * n - 2, 1)
+            return self.frames[k if k < n else 2 * n - 2 - k]
         frame = self.src.read()
         if frame is None:  # loop the video
             self.src.close()
             self.src.open()
             frame = self.src.read()
+        return frame
+
+    def poll(self) -> bool:
+        if self.seq >= self.n:
+            return False
+        frame = self._next_frame()
         if self.t0 is None:
             self.t0 = time.monotonic()
         wait = self.t0 + self.seq * self.period - time.monotonic()
@@ -375,10 +395,11 @@ class LatencyFigures:
     dropped: int
 
 
-def latency(drive_yaml: Path, launch_file: Path | None, seconds: float, inline: bool = True) -> LatencyFigures:
+def latency(drive_yaml: Path, launch_file: Path | None, seconds: float, inline: bool = True,
+            predecoded_s: float = 0.0) -> LatencyFigures:
     specs = _launch(drive_yaml, launch_file)
     specs = _swap(specs, "camera_ingest", "paced_camera", {"drive": str(drive_yaml), "fps": 30.0,
-                                                           "duration_s": seconds})
+                                                           "duration_s": seconds, "predecoded_s": predecoded_s})
     work: dict[int, float] = {}
     timed_specs = []
     for spec in specs:
@@ -526,6 +547,8 @@ def main() -> int:
     ap.add_argument("--latency-s", type=float, default=20.0, help="seconds of 30 fps frames per size")
     ap.add_argument("--compare-queued", action="store_true",
                     help="also measure the latency with every node taking its messages in its own thread")
+    ap.add_argument("--compare-predecoded", action="store_true",
+                    help="also measure the latency with a camera whose frames cost no host CPU (decoded up front)")
     ap.add_argument("--memory-minutes", type=float, default=10.0, help="drive minutes of the looped run")
     ap.add_argument("--memory-size", default="960x540", help="image size of the looped run")
     ap.add_argument("--launch", type=Path, help="graph to run (default: the replay command's launch file)")
@@ -577,6 +600,9 @@ def main() -> int:
             if args.compare_queued:
                 print_latency(latency(drive_yaml, args.launch, args.latency_s, inline=False), args.latency_s,
                               "inline=False: a queue and a thread hand-over per node")
+            if args.compare_predecoded:
+                print_latency(latency(drive_yaml, args.launch, args.latency_s, predecoded_s=UNIQUE_S),
+                              args.latency_s, f"camera frames decoded up front, {UNIQUE_S:.0f} s played back and forth")
             worst = max([lat.p99_ms, *lat.events])
             verdicts.append((f"{w}x{h}: frame-to-CAN p99 < {TARGET_P99_MS:.0f} ms (p99 {lat.p99_ms:.1f} ms, "
                              f"level-change sends max {max(lat.events, default=float('nan')):.1f} ms; "
