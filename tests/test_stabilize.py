@@ -4,13 +4,12 @@ The synthetic scene is a textured floor plus a textured building wall (X = 0, Y 
 rendered with cv2.warpPerspective from known camera poses (2x2 supersampled, so a
 pixel integrates its footprint), with sensor noise: every frame's true
 image-to-ground homography is exact. The sim test renders a short drive of the
-committed ``moving_approach`` scenario with the physical simulator and decodes its
+committed ``moving_approach`` scenario with the physical simulator at its own size and decodes its
 H.264 video with OpenCV, as replay does.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 import math
 from pathlib import Path
@@ -124,12 +123,13 @@ REGION = np.array([[r * math.sin(p), -r * math.cos(p)] for r in np.linspace(0.3,
                    for p in np.linspace(0, math.pi / 2, 10)])
 
 
-def errors(H_est: np.ndarray, H_true: np.ndarray) -> tuple[float, float]:
-    """Corner pixel error (px) and worst ground error over the observation region (cm)."""
+def errors(H_est: np.ndarray, H_true: np.ndarray, rms: bool = False) -> tuple[float, float]:
+    """Corner pixel error (px) and ground error over the observation region (cm): worst point, or RMS."""
     pix = cv2.perspectiveTransform(REGION[None], np.linalg.inv(H_true))[0]
     ground = cv2.perspectiveTransform(pix[None], H_est)[0]
+    d = np.hypot(*(ground - REGION).T) * 100
     return (float(np.hypot(*(corner_px(H_est) - corner_px(H_true)))),
-            float(np.max(np.hypot(*(ground - REGION).T))) * 100)
+            float(np.sqrt(np.mean(d * d)) if rms else np.max(d)))
 
 
 def run(frames, H_true, config: StabConfig | None = None, H0: np.ndarray | None = None):
@@ -287,21 +287,28 @@ def test_bad_input_is_a_clear_error(moving):
 
 # ------------------------------------------------------------- the simulator
 def test_sim_drive_against_its_true_homographies(tmp_path):
-    """A short render of the committed moving_approach scenario (H.264, 480x270), decoded with OpenCV."""
+    """A short fresh render of the committed moving_approach scenario (H.264, 640x360), decoded with OpenCV.
+
+    The render is at the scenario's own size: libx264's bytes repeat run to run only when the
+    width is a multiple of 64 (`scenario.load_scenario` enforces it; a smaller view set through
+    ``dataclasses.replace`` bypassed that check and made this test fail about one run in ten).
+    The limits are the issue's targets: corner median < 0.5 px and p95 < 1.5 px, and ground
+    error over the observation region (RMS) < 1 cm at the median frame. Without tracking
+    (H0 kept) the corner is 11 px off at the median frame and the ground a metre.
+    """
     from vehicle_nlos.sim.scenario import load_scenario
     from vehicle_nlos.sim.simulate import render_drive
 
     sc = load_scenario(ROOT / "sim_data/scenarios/moving_approach.yaml")
-    sc = dataclasses.replace(sc, camera=dataclasses.replace(sc.camera, width=480, height=270))  # faster to render
     path = render_drive(sc, tmp_path, max_frames=36)
     d = drive_format.load(path)
     frames, Ht, M = _decoded(d)
-    assert len(frames) == 36
+    assert len(frames) == 36 and frames[0].shape == (360, 640)
     st, res = run(frames, Ht, H0=d.image_to_ground)
     assert all(r.valid for r in res)
-    err = np.array([errors(r.H, M @ h) for r, h in zip(res, Ht)])
+    err = np.array([errors(r.H, M @ h, rms=True) for r, h in zip(res, Ht)])
     assert np.median(err[:, 0]) < 0.5 and np.percentile(err[:, 0], 95) < 1.5
-    assert np.median(err[:, 1]) < 3.0  # cm; at 11 m a 0.1 px error in depth is ~2 cm
+    assert np.median(err[:, 1]) < 1.0  # cm, RMS over the region within 3 m of the corner
 
 
 def test_parameter_file_equals_the_defaults():
