@@ -44,7 +44,7 @@ _TRACKING = {
     "min_features": ("fewer tracked features: LOST", 8, 5000),
     "min_inliers": ("fewer homography inliers: LOST", 8, 5000),
     "min_inlier_ratio": ("inliers / tracked below this: LOST", 0.0, 1.0),
-    "kf_min_fraction": ("top up, then re-key, below this fraction of max_features", 0.0, 1.0),
+    "kf_min_fraction": ("top up, then re-key, below this fraction of the keyframe's initial features", 0.0, 1.0),
     "kf_max_deform": ("re-key when the view has stretched this much since the keyframe", 0.01, 5.0),
     "max_range_m": ("features only on ground within this distance of the corner (m)", 1.0, 1000.0),
     "mask_bottom_px": ("image rows hidden by the vehicle's bonnet (full-res px)", 0, 10000),
@@ -56,8 +56,10 @@ _TRACKING = {
     "max_duplicate_run": ("identical frames tolerated in a row before the image counts as frozen", 0, 1000),
     "blur_ratio": ("x or y sharpness below this fraction of its running level: blurred", 0.0, 1.0),
     "sharpness_alpha": ("EMA weight of the running sharpness level", 0.0, 1.0),
-    "static_max_motion_px": ("tracked motion below this: the image is still (full-res px)", 0.0, 10.0),
-    "static_noise_factor": ("still, and the thumbnail differs by less than this x the noise: STATIC", 1.0, 100.0),
+    "static_max_motion_px": ("image motion since the last tracked frame below this: STATIC, not tracked (full-res px)",
+                             0.0, 10.0),
+    "static_check_max_px": ("last tracked frame moved less than this (full-res px): stillness checked, "
+                            "no coarse pass", 0.0, 1000.0),
     "reacquire_orb": ("after a loss, also try ORB matching against the keyframe", None, None),
     "orb_features": ("ORB keypoints for re-acquisition and the orb tracker", 50, 10000),
 }

@@ -20,13 +20,30 @@ and by ``tests/test_stabilize.py`` on exact synthetic warps):
   stretched a lot since the keyframe (pre-warping took the synthetic median
   corner error from 0.9 to 0.09 px). The keyframe is matched to the frame's
   mean brightness first (clouds, auto-exposure: 0.56 -> 0.11 px on
-  ``parked_clouds_approach``).
+  ``parked_clouds_approach``). The fine pass needs no pyramid (``fine_levels``
+  0: the pre-warp leaves a few px at most; one level when re-acquiring, where
+  the prediction is ORB's) and works in the box around the features only (the
+  top of the frame is sky and wall); its result differs from a whole-frame pass
+  by < 0.004 px. It is repeated once from its own result when that moved more
+  than ``retrack_px``.
 - **Keyframes bound drift.** Each new keyframe passes its own error on. So
   when features leave the view the keyframe is *kept* and topped up from its
   own candidate corners that are in view now; a new keyframe is made only when
   too few remain (``kf_min_fraction`` of its initial count) or the view has
   stretched by ``kf_max_deform``. Re-keying on every loss of features, as
   first written, drifted ~5x more on the sim drives.
+- **Many features.** The chain of keyframes is a random walk whose step is the
+  fit error of G when a keyframe is made (~0.1 px with ~150 features on the sim
+  drives, whose features are 2-3x noisier than on the synthetic scene), so
+  ``max_features`` matters: geometric mean over the 8 moving sim drives x 3 start
+  frames of the median / p95 corner error and the median ground error, for
+  240 / 480 / 720 / 960 features: 1.06 / 0.89 / 0.71 / 0.69 px, 4.1 / 3.7 / 2.9 /
+  2.7 px, 2.6 / 2.1 / 1.9 / 1.9 cm. 720 is the default (~400 in view).
+- **One run is one sample.** A change that moves an estimate by 1e-4 px can move
+  a keyframe by a frame, and then the chain is another realisation of the same
+  random walk: one drive's p95 varies 2-3x between start frames 0, 7 and 14. The
+  single-run figures below are therefore indicative only; compare settings over
+  several start frames (``bench/stabilize.py`` prints the default's spread).
 - **KLT vs ORB.** Descriptor matching (``tracker="orb"``) was measured 5-20x
   less accurate (keypoints are not sub-pixel) and slower; ORB is kept for
   re-acquisition after a loss, where its search range matters.
@@ -60,13 +77,22 @@ and by ``tests/test_stabilize.py`` on exact synthetic warps):
   re-acquire against that keyframe (KLT from the last good estimate, then ORB
   matching), and the output turns valid again by itself. A valid output always
   has a homography that fits the frame's own features.
-- **Parked vehicle.** When two consecutive tracked frames moved less than
-  ``static_max_motion_px``, their thumbnail difference is the noise level; while
-  later thumbnails differ from the last tracked one by less than
-  ``static_noise_factor`` times that, the image has not moved: the previous
-  ``H`` is returned with state STATIC and no tracking is done (about 0.3 ms a
-  frame). Comparing with the last *tracked* frame, not the previous one, means a
-  slow creep still triggers tracking.
+- **Parked vehicle.** While the last tracked frame moved less than
+  ``static_check_max_px``, each frame's quarter-size thumbnail is compared with
+  the last tracked frame's by one Gauss-Newton step of an affine motion fit
+  (`_StillnessCheck`, ~0.1 ms). If its corners moved less than
+  ``static_max_motion_px`` the image has not moved: the last tracked ``H`` is
+  returned unchanged with state STATIC (the ground sampler's map cache then
+  hits) and nothing is tracked. Comparing with the last *tracked* frame, not the
+  previous one, bounds the error by the threshold and lets a slow creep add up
+  until it is tracked. Otherwise, nearly still, the coarse pass is skipped (the
+  last estimate is as close as it would get). The sim's parked drives shake by
+  0.2-0.5 px (idle vibration), which is motion: a threshold of 0.3 or 0.5 px
+  made ~40-70% of their frames STATIC with a corner error still ~0.1 px, but the
+  unstabilised shake then reached the ground patch and ``parked_standing``
+  raised a false APPROACHING; at 0.15 px only a still image is STATIC. (KLT
+  straight from the un-warped keyframe when nearly still was as accurate,
+  0.05 px, but also made ``parked_standing`` alert: the pre-warp stays.)
 """
 
 from __future__ import annotations
@@ -93,15 +119,15 @@ class StabConfig:
     tracker: str = "klt"  # "klt" (pyramidal Lucas-Kanade) or "orb" (descriptor matching)
     method: str = "magsac"  # robust homography estimator: "magsac" or "ransac"
     ransac_thresh_px: float = 1.5  # inlier threshold (MAGSAC: max sigma), processing px
-    max_features: int = 240  # features per keyframe
+    max_features: int = 720  # features per keyframe
     grid: tuple[int, int] = (8, 6)  # detection buckets (columns, rows) over the image
     quality_level: float = 0.005  # goodFeaturesToTrack relative corner quality
     min_distance_px: float = 8.0  # minimum distance between detections, processing px
     win_size: int = 15  # KLT window (processing px)
     pyr_levels: int = 3  # KLT pyramid levels above the base (coarse pass)
     coarse_features: int = 48  # features of the coarse pass (full pyramid, no pre-warp)
-    fine_levels: int = 1  # pyramid levels of the fine pass (after the pre-warp)
-    retrack_px: float = 2.0  # estimate this far (full-res px) from the prediction: track once more from it
+    fine_levels: int = 0  # pyramid levels of the fine pass (after the pre-warp)
+    retrack_px: float = 4.0  # estimate this far (full-res px) from the prediction: track once more from it
     min_features: int = 30  # fewer tracked features -> LOST
     min_inliers: int = 20  # fewer homography inliers -> LOST
     min_inlier_ratio: float = 0.35  # inliers / tracked below this -> LOST
@@ -117,8 +143,8 @@ class StabConfig:
     max_duplicate_run: int = 2  # identical frames tolerated in a row (codec skip frames)
     blur_ratio: float = 0.8  # x or y sharpness below this fraction of its running level: blurred
     sharpness_alpha: float = 0.05  # EMA weight of the running sharpness level
-    static_max_motion_px: float = 0.1  # tracked motion below this (full-res px): the image is still
-    static_noise_factor: float = 1.25  # still, and thumbnail difference within this x the noise level: STATIC
+    static_max_motion_px: float = 0.15  # thumbnail motion since the last tracked frame below this (full-res px): STATIC
+    static_check_max_px: float = 2.0  # last tracked frame moved less than this: stillness check, and no coarse pass
     reacquire_orb: bool = True  # after a loss, also try ORB matching against the keyframe
     orb_features: int = 800  # ORB keypoints for re-acquisition / the ORB tracker
 
@@ -198,9 +224,39 @@ def _match_gain(ref: np.ndarray, img: np.ndarray, pts: np.ndarray) -> np.ndarray
     return ref if abs(gain - 1.0) < 0.002 else cv2.convertScaleAbs(ref, alpha=gain)
 
 
-def _mad(a: np.ndarray, b: np.ndarray) -> float:
-    """Mean absolute difference of two uint8 images (grey levels)."""
-    return float(cv2.norm(a, b, cv2.NORM_L1)) / a.size
+class _StillnessCheck:
+    """How far a thumbnail has moved from a reference thumbnail: one Gauss-Newton step of an affine fit.
+
+    For sub-pixel motion, ``img - ref`` is ``-grad(ref) . d(x)`` with ``d`` affine in the pixel
+    position (vibration is a shift, a small rotation and a small scale). The normal equations of
+    that least-squares fit are made once per reference, so a check is one (6 x N) product: about
+    0.1 ms on a 240x135 thumbnail. Returned is the largest displacement of the thumbnail's
+    corners in thumbnail pixels: valid for motion well under one thumbnail pixel, and large
+    (or meaningless, which the caller treats as "moved") beyond.
+    """
+
+    def __init__(self, ref: np.ndarray) -> None:
+        h, w = ref.shape
+        f = ref.astype(np.float32)
+        gx = cv2.Sobel(f, cv2.CV_32F, 1, 0, ksize=3, scale=1 / 8)[1:-1, 1:-1].ravel()
+        gy = cv2.Sobel(f, cv2.CV_32F, 0, 1, ksize=3, scale=1 / 8)[1:-1, 1:-1].ravel()
+        yy, xx = np.mgrid[1:h - 1, 1:w - 1].astype(np.float32)
+        xx = (xx.ravel() - w / 2) / (w / 2)  # centred and scaled: a well-conditioned system
+        yy = (yy.ravel() - h / 2) / (w / 2)
+        self.J = np.stack([gx, gx * xx, gx * yy, gy, gy * xx, gy * yy])  # (6, N)
+        A = (self.J @ self.J.T).astype(np.float64)
+        self.Ainv = np.linalg.inv(A) if np.linalg.cond(A) < 1e8 else None
+        self.ref = f[1:-1, 1:-1].ravel()
+        self.corners = np.array([[1, cx, cy] for cx in (-1.0, 1.0) for cy in (-h / w, h / w)])
+
+    def moved(self, img: np.ndarray) -> float:
+        """Largest corner displacement of ``img`` relative to the reference, in its pixels (inf: no estimate)."""
+        if self.Ainv is None:
+            return math.inf
+        diff = img[1:-1, 1:-1].astype(np.float32).ravel() - self.ref
+        p = self.Ainv @ (self.J @ diff).astype(np.float64)
+        d = np.stack([self.corners @ p[:3], self.corners @ p[3:]], axis=1)
+        return float(np.max(np.hypot(d[:, 0], d[:, 1])))
 
 
 def _sharpness(img: np.ndarray) -> np.ndarray:
@@ -252,6 +308,8 @@ class Stabilizer:
                         criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 0.01),
                         flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
         self._lk_fine = dict(self._lk, maxLevel=cfg.fine_levels)
+        # re-acquiring (after a loss the prediction is only ORB's or a stale one): one level more
+        self._lk_recover = dict(self._lk, maxLevel=max(1, cfg.fine_levels))
         self._lk = dict(self._lk, maxLevel=max(0, cfg.pyr_levels - 1))  # coarse pass: on half-size images
         self._orb: cv2.ORB | None = None
         self._kf: _Keyframe | None = None
@@ -261,12 +319,11 @@ class Stabilizer:
         self._last_scale = float("nan")
         self._since_valid = 0  # frames since the last valid one
         self._ref_thumb: np.ndarray | None = None  # thumbnail of the last tracked frame
+        self._still_check: _StillnessCheck | None = None  # motion of a thumbnail from _ref_thumb (made lazily)
+        self._motion_px = math.inf  # largest feature motion between the last two tracked frames (full px)
         self._prev_thumb: np.ndarray | None = None
         self._dup_run = 0
         self._sharp_ref: np.ndarray | None = None  # running (x, y) sharpness of accepted frames
-        self._still = False  # the last two tracked frames did not move
-        self._tracked_last = False  # the previous frame was tracked (not skipped or invalid)
-        self._noise_mad = 0.0  # thumbnail mean |difference| of two motionless frames
         self._last_quality = msgs.StabQuality()
         self.frames = 0  # frames seen
         self.tracked = 0  # frames on which the tracker ran (not skipped as STATIC or rejected early)
@@ -290,7 +347,6 @@ class Stabilizer:
         self.frames += 1
         if dropped > 0:
             self._since_valid += int(dropped)
-            self._tracked_last = False
         if gray.ndim != 2 or gray.shape != self.shape:
             raise GeometryError(f"frame shape {gray.shape} differs from the configured {self.shape} (grey HxW)")
         cfg = self.cfg
@@ -310,8 +366,7 @@ class Stabilizer:
             return self._invalid("motion blur")
         if self._kf is None:
             return self._initialise(*self._pyramid(gray, half), thumb, sharp)
-        if self._since_valid == 0 and self._still and _mad(thumb, self._ref_thumb) <= \
-                cfg.static_noise_factor * self._noise_mad:
+        if self._is_still(thumb):
             return self._static()
 
         img, small = self._pyramid(gray, half)
@@ -343,16 +398,12 @@ class Stabilizer:
                 sharp: np.ndarray) -> None:
         """Adopt a tracked frame: remember its pose, and whether the image moved since the last one."""
         cfg = self.cfg
-        consecutive = self._since_valid == 0 and self._tracked_last
-        motion = self._moved_px(G, self._G, src_inl)
-        self._still = consecutive and motion < cfg.static_max_motion_px
-        if self._still:  # two frames with no motion: their difference is the noise level
-            self._noise_mad = _mad(thumb, self._ref_thumb)
+        self._motion_px = self._moved_px(G, self._G, src_inl) if self._since_valid == 0 else math.inf
         self._G, self._H = G, H
         self._remember_corner(H)
         self._since_valid = 0
-        self._tracked_last = True
         self._ref_thumb = thumb
+        self._still_check = None
         a = cfg.sharpness_alpha
         self._sharp_ref = (1 - a) * self._sharp_ref + a * sharp
 
@@ -360,10 +411,24 @@ class Stabilizer:
         """Largest displacement (full-res px) between where G and G_ref put the points."""
         return float(np.max(np.hypot(*(_proj(G, pts) - _proj(G_ref, pts)).T))) / self.cfg.scale
 
+    def _is_still(self, thumb: np.ndarray) -> bool:
+        """The image has moved less than ``static_max_motion_px`` since the last tracked frame.
+
+        Checked only right after valid frames and while the camera was nearly still (a driving
+        car does not pay for it). The comparison is with the last *tracked* frame, whose
+        homography a STATIC frame repeats: the error is bounded by the threshold, and a slow
+        creep adds up until it triggers tracking.
+        """
+        cfg = self.cfg
+        if self._since_valid or self._motion_px >= cfg.static_check_max_px or self._ref_thumb is None:
+            return False
+        if self._still_check is None:
+            self._still_check = _StillnessCheck(self._ref_thumb)
+        return self._still_check.moved(thumb) * (self.shape[1] / thumb.shape[1]) < cfg.static_max_motion_px
+
     def _static(self) -> StabResult:
         """The image has not moved since the last tracked frame: keep its homography, skip the work."""
         q = self._last_quality
-        self._tracked_last = False
         self._last_quality = msgs.StabQuality(state=StabState.STATIC, features=q.features, inliers=q.inliers,
                                               inlier_ratio=q.inlier_ratio, reproj_px=q.reproj_px,
                                               reproj_cm=q.reproj_cm, corner_px=q.corner_px)
@@ -381,7 +446,6 @@ class Stabilizer:
 
     def _invalid(self, reason: str, features: int = 0) -> StabResult:
         self._since_valid += 1
-        self._tracked_last = False
         q = msgs.StabQuality(state=StabState.LOST, features=features)
         self._last_quality = q
         return StabResult(self._H.copy(), q, False, reason)
@@ -394,9 +458,9 @@ class Stabilizer:
         self._G = np.eye(3)
         self._H = self._H0p @ self._S
         self._ref_thumb = thumb
+        self._still_check = None
         self._sharp_ref = sharp
         self._since_valid = 0
-        self._tracked_last = True
         self._remember_corner(self._H)
         n = len(self._kf.pts)
         self._last_quality = msgs.StabQuality(state=StabState.TRACKING, features=n, inliers=n, inlier_ratio=1.0,
@@ -485,13 +549,19 @@ class Stabilizer:
         than ``retrack_px`` from where it started (re-acquisition, a jolt the coarse pass
         missed), the pre-warp was poor and the fine pass is repeated once from the new estimate.
         """
-        if self.cfg.tracker == "klt":
+        if self.cfg.tracker == "klt" and not self._nearly_still():
             G_pred = self._coarse(small, G_pred)
         res = self._measure(img, G_pred)
         if (isinstance(res, tuple) and self.cfg.tracker == "klt"
                 and self._moved_px(res[0], G_pred, res[2][res[4]]) > self.cfg.retrack_px):
             res = self._measure(img, res[0])
         return res
+
+    def _nearly_still(self) -> bool:
+        """The last tracked frame moved less than ``static_check_max_px``: the last estimate is
+        within a pixel or two, as close as the coarse pass would bring it (a parked car's idle
+        vibration), so the fine pass starts from it directly."""
+        return self._since_valid == 0 and self._motion_px < self.cfg.static_check_max_px
 
     def _measure(self, img: np.ndarray, G_pred: np.ndarray):
         """Correspondences keyframe -> img and the robust homography G, or a reason string."""
@@ -504,9 +574,25 @@ class Stabilizer:
             # lot since the keyframe, which is what KLT's translational window measures well.
             src = kf.pts
             init = cv2.perspectiveTransform(src, G_pred).astype(np.float32)
-            warped = cv2.warpPerspective(kf.image, G_pred, (pw, ph), flags=cv2.INTER_LINEAR)
-            warped = _match_gain(warped, img, init.reshape(-1, 2))
-            dst, st, _ = cv2.calcOpticalFlowPyrLK(warped, img, init, init.copy(), **self._lk_fine)
+            # only the box around the features is warped and tracked in (its corner aligned to the
+            # pyramid, so the KLT levels are those of the whole frame): the frame's top is sky and wall
+            lk = self._lk_fine if self._since_valid == 0 else self._lk_recover
+            a = 2 ** lk["maxLevel"]
+            m = cfg.win_size * a + 4
+            lo = np.floor(init.reshape(-1, 2).min(axis=0)).astype(int) - m
+            hi = np.ceil(init.reshape(-1, 2).max(axis=0)).astype(int) + m
+            x0, y0 = max(0, int(lo[0]) // a * a), max(0, int(lo[1]) // a * a)
+            x1, y1 = min(pw, int(hi[0])), min(ph, int(hi[1]))
+            if x1 - x0 < 2 * m or y1 - y0 < 2 * m:
+                return "features out of view"
+            off = np.float32([x0, y0])
+            T = np.array([[1.0, 0.0, -x0], [0.0, 1.0, -y0], [0.0, 0.0, 1.0]])
+            warped = cv2.warpPerspective(kf.image, T @ G_pred, (x1 - x0, y1 - y0), flags=cv2.INTER_LINEAR)
+            crop = img[y0:y1, x0:x1]
+            init = init - off
+            warped = _match_gain(warped, crop, init.reshape(-1, 2))
+            dst, st, _ = cv2.calcOpticalFlowPyrLK(warped, crop, init, init.copy(), **lk)
+            dst = dst + off
             src, dst = src.reshape(-1, 2), dst.reshape(-1, 2)
             ok = st.ravel() == 1
         else:
@@ -575,12 +661,18 @@ class Stabilizer:
         return kf.orb[0][qi], cur[ti]
 
     def _orb_guess(self, img: np.ndarray) -> np.ndarray | None:
-        """A coarse keyframe->img homography from ORB matches (re-acquisition), or None."""
+        """A coarse keyframe->img homography from ORB matches (re-acquisition), or None.
+
+        It only seeds KLT, whose result must pass every test of a valid frame, so half of
+        ``min_inliers`` consistent matches (at least 8) are enough: after a long gap the
+        keyframe may be seen at a very different scale and few descriptors match.
+        """
+        need = max(8, self.cfg.min_inliers // 2)
         src, dst = self._orb_matches(img)
-        if len(src) < self.cfg.min_inliers:
+        if len(src) < need:
             return None
         G, inl = cv2.findHomography(src, dst, cv2.USAC_MAGSAC, 3.0, maxIters=2000, confidence=0.999)
-        if G is None or int(inl.sum()) < self.cfg.min_inliers:
+        if G is None or int(inl.sum()) < need:
             return None
         return G
 
@@ -641,6 +733,5 @@ class Stabilizer:
         keep = keep.reshape(-1, 2)
         xi = np.clip(keep[:, 0].astype(int), 0, mask.shape[1] - 1)
         yi = np.clip(keep[:, 1].astype(int), 0, mask.shape[0] - 1)
-        keep = keep[mask[yi, xi] > 0]
-        self._kf = self._new_keyframe(img, small, Hp, keep)
+        self._kf = self._new_keyframe(img, small, Hp, keep[mask[yi, xi] > 0])
         self._G = np.eye(3)

@@ -17,18 +17,20 @@ stabilizer:
     tracker: klt            # Lucas-Kanade from the pre-warped keyframe; orb matching measured 5-40x worse
     method: magsac          # cv2.USAC_MAGSAC or ransac: mixed on the sim drives, see stabilize.py
     ransac_thresh_px: 1.5   # inlier threshold (MAGSAC: max sigma), processing px; features are tracked to ~0.3 px
-    max_features: 240       # features per keyframe (more did not help: noise is per feature, the fit is global)
+    max_features: 720       # features per keyframe (~400 in view): the keyframe chain's random walk shrinks with
+                            # the fit error (8 moving drives x 3 starts, median corner: 240 -> 1.06 px, 720 -> 0.71)
     grid: [8, 6]            # buckets (columns, rows): each gets max_features/48 features, so they cover the view
     quality_level: 0.005    # low: the floor is faint texture; KLT needs texture, not perfect corners
     min_distance_px: 8.0    # between features, processing px
     win_size: 15            # KLT window, processing px
     pyr_levels: 3           # coarse pass pyramid (on the half-size image): absorbs jolts of ~60 px
     coarse_features: 48     # features in the coarse pass (a cheap first estimate)
-    fine_levels: 1          # fine pass pyramid: it starts from the coarse estimate, within a few px
-    retrack_px: 2.0         # fine pass moved the estimate this far from its start: repeat it once
+    fine_levels: 0          # fine pass pyramid: it starts from the coarse estimate, within a few px (one level
+                            # more while re-acquiring)
+    retrack_px: 4.0         # fine pass moved the estimate this far from its start: repeat it once
     # --- keyframes (drift) ---
-    kf_min_fraction: 0.6    # features below 60% of max_features: top up from the keyframe's candidates in view,
-                            # and only if that fails make a new keyframe (each new keyframe adds its error)
+    kf_min_fraction: 0.6    # features below 60% of the keyframe's initial count: top up from its candidates in
+                            # view, and only if that fails make a new keyframe (each new keyframe adds its error)
     kf_max_deform: 0.5      # re-key when the view has stretched 50% since the keyframe (pre-warped KLT copes)
     # --- where features may be (points off the ground plane break a homography) ---
     max_range_m: 25.0       # ground within 25 m of the corner; beyond, pixels are metres long and texture smears
@@ -51,6 +53,7 @@ stabilizer:
     reacquire_orb: true     # after a loss, ORB matching against the keyframe when KLT cannot re-acquire
     orb_features: 800
     # --- parked vehicle ---
-    static_max_motion_px: 0.1   # two tracked frames closer than 0.1 px everywhere: the image is still
-    static_noise_factor: 1.25   # then, while a thumbnail differs from the last tracked frame's by less than
-                                # 1.25x the noise-only difference, the frame is STATIC and not tracked
+    static_max_motion_px: 0.15  # a thumbnail (1/4 size) moved less than 0.15 px (full-res, affine fit) from the
+                                # last tracked frame: STATIC, that frame's H is repeated and nothing is tracked
+    static_check_max_px: 2.0    # the check runs only while the last tracked frame moved less than 2 px; then the
+                                # last estimate is as close as the coarse pass would get: the coarse pass is skipped
