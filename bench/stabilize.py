@@ -1,7 +1,7 @@
 """Stabilisation accuracy and speed on the moving sim drives (true per-frame homographies).
 
-For every drive under ``sim_data/`` whose truth.json has per-frame homographies and
-whose camera moves, prints (default settings, then the measured alternatives):
+For every drive under ``sim_data/`` whose truth.json has per-frame homographies (a
+parked camera shakes, so those are scored too), prints (default settings, then the measured alternatives):
 
 - corner pixel error: median and 95th percentile over the frames where the corner is
   inside the image (px), and at the last frame ("drift" after 10 s, or at the end of
@@ -17,10 +17,19 @@ reference of frame t is the drive's H0 moved by the true motion,
 ``H0 @ inv(T_0) @ T_t``. Alternatives: USAC_MAGSAC vs RANSAC, KLT vs ORB matching,
 full vs half resolution.
 
-Speed: the first drive's video is upscaled to 960x540 and 1280x720 and re-encoded
-(H.264 CRF 18, PyAV); printed are decode-only frames/s of that video (OpenCV) and
-stabiliser-only frames/s (process CPU time, OpenCV on one thread) on its frames. The
-machine is shared with other jobs: figures are noisy; the ratio is taken in one run.
+One run is one sample: the keyframe chain is a random walk, and a change of 1e-4 px
+in one estimate can move a keyframe by a frame and a drive's p95 by 2-3x. So the
+default is also scored from start frames 0, 7 and 14 (the start homography moved
+by the true motion) on the drives whose camera moves; the summary line is the
+geometric mean over those drives of each figure's mean over the start frames:
+compare settings on it, not on one drive's run.
+
+Speed: the first moving drive's video, and the first parked one's, are upscaled to
+960x540 and 1280x720 and re-encoded (H.264 CRF 18, PyAV); printed are decode-only
+frames/s of that video (OpenCV) and stabiliser-only frames/s (process CPU time,
+OpenCV on one thread) on its frames, with how many frames were tracked (the others
+were STATIC: the image had not moved). The machine is shared with other jobs:
+figures are noisy; the ratio is taken in one run.
 
     python bench/stabilize.py [--render] [--drives NAME ...]
 
@@ -93,15 +102,30 @@ def score(frames, truth, H0, cfg: StabConfig, fps: float) -> dict:
             "drift": ce[k10], "drift_t": k10 / fps, "valid": np.mean(valid), "inview": iv.mean()}
 
 
-def moving_drives(names: list[str] | None) -> list[Path]:
+START_FRAMES = (0, 7, 14)
+
+
+def spread(frames, truth, H0, fps: float) -> dict:
+    """Default settings scored from several start frames: figure -> list over START_FRAMES."""
+    M = H0 @ np.linalg.inv(truth[0])
+    runs = [score(frames[k:], truth[k:], M @ truth[k], StabConfig(), fps) for k in START_FRAMES]
+    return {key: [r[key] for r in runs] for key in ("corner_med", "corner_p95", "ground_med")}
+
+
+def sim_drives(names: list[str] | None) -> list[Path]:
+    """Every sim drive with per-frame homographies in its truth.json."""
     out = []
     for yml in sorted(ROOT.glob("sim_data/*/drive.yaml")):
         if names and yml.parent.name not in names:
             continue
-        tr = drive_format.load_truth(yml.parent / "truth.json")
-        if tr.camera and not np.allclose(tr.homography(0), tr.homography(tr.frames - 1)):
+        if drive_format.load_truth(yml.parent / "truth.json").camera:
             out.append(yml)
     return out
+
+
+def moves(truth: list[np.ndarray]) -> bool:
+    """The vehicle moves: the true corner pixel travels more than 5 px (a parked one shakes ~0.5 px)."""
+    return float(np.max([np.hypot(*(corner(T) - corner(truth[0]))) for T in truth])) > 5.0
 
 
 def rerender(yml: Path, tmp: Path) -> Path:
@@ -127,36 +151,37 @@ def upscale_video(frames: list[np.ndarray], size: tuple[int, int], fps: float, p
             out.mux(p)
 
 
-def speed(frames, H0, fps: float, tmp: Path) -> None:
+def speed(frames, H0, fps: float, tmp: Path, name: str) -> None:
     h, w = frames[0].shape
     for size in ((960, 540), (1280, 720)):
-        path = tmp / f"up_{size[0]}.mp4"
+        path = tmp / f"up_{name}_{size[0]}.mp4"
         upscale_video(frames, size, fps, path)
         t = time.perf_counter()
         big = decode(path)
         dec = len(big) / (time.perf_counter() - t)
         sx, sy = size[0] / w, size[1] / h
         S = np.array([[sx, 0, 0.5 * sx - 0.5], [0, sy, 0.5 * sy - 0.5], [0, 0, 1.0]])
-        for name, kw in (("default", {}), ("scale 0.5", {"scale": 0.5})):
+        for label, kw in (("default", {}), ("scale 0.5", {"scale": 0.5})):
             st = Stabilizer(H0 @ np.linalg.inv(S), big[0].shape, StabConfig(**kw))
             t = time.process_time()
             for f in big:
                 st.update(f)
             fps_stab = len(big) / (time.process_time() - t)
-            print(f"  {size[0]}x{size[1]} {name:9s}: stabiliser {fps_stab:6.0f} frames/s, "
+            print(f"  {size[0]}x{size[1]} {label:9s}: stabiliser {fps_stab:6.0f} frames/s, "
                   f"decode-only {dec:6.0f} frames/s (ratio {fps_stab / dec:.2f}), {st.tracked}/{len(big)} tracked")
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--render", action="store_true", help="re-render the scenarios with the current simulator")
-    ap.add_argument("--drives", nargs="*", help="drive folder names (default: every moving sim drive)")
+    ap.add_argument("--drives", nargs="*", help="drive folder names (default: every sim drive with per-frame truth)")
     args = ap.parse_args()
     cv2.setNumThreads(1)
     with tempfile.TemporaryDirectory() as tmpdir:
         tmp = Path(tmpdir)
-        drives = moving_drives(args.drives)
-        first = None
+        drives = sim_drives(args.drives)
+        first: dict[str, tuple] = {}
+        spreads = []
         for yml in drives:
             if args.render:
                 yml = rerender(yml, tmp)
@@ -172,11 +197,25 @@ def main() -> None:
                       f"({s['inview']:.0%} of frames in view) | ground cm rms median {s['ground_med']:5.2f} "
                       f"p95 {s['ground_p95']:5.2f} max {s['ground_max']:5.2f} | drift at {s['drift_t']:.1f} s {s['drift']:5.2f} px "
                       f"| valid {s['valid']:.0%}")
-            first = first or (frames, d.image_to_ground, d.fps)
+            moving = moves(truth)
+            if moving:
+                sp = spread(frames, truth, d.image_to_ground, d.fps)
+                spreads.append(sp)
+                print(f"  {'default from frames ' + ','.join(map(str, START_FRAMES)):31s} corner px median "
+                      f"{' '.join(f'{v:.2f}' for v in sp['corner_med'])} p95 "
+                      f"{' '.join(f'{v:.2f}' for v in sp['corner_p95'])} | ground cm rms median "
+                      f"{' '.join(f'{v:.2f}' for v in sp['ground_med'])}")
+            first.setdefault("moving" if moving else "parked", (frames, d.image_to_ground, d.fps, yml.parent.name))
+        if spreads:
+            def gmean(key: str) -> float:
+                return float(np.exp(np.mean([np.log(max(np.mean(sp[key]), 1e-3)) for sp in spreads])))
+            print(f"default over {len(spreads)} moving drives x {len(START_FRAMES)} start frames (geometric mean of "
+                  f"the means): corner px median {gmean('corner_med'):.2f} p95 {gmean('corner_p95'):.2f} | "
+                  f"ground cm rms median {gmean('ground_med'):.2f}")
         print("targets: corner median < 0.5 px, p95 < 1.5 px; ground < 1 cm within 3 m; >= 150 frames/s at 960x540")
-        if first:
-            print("speed (one OpenCV thread; noisy, shared machine):")
-            speed(*first, tmp)
+        for kind, (frames, H0, fps, name) in first.items():
+            print(f"speed, {kind} ({name}; one OpenCV thread; noisy, shared machine):")
+            speed(frames, H0, fps, tmp, name)
 
 
 if __name__ == "__main__":

@@ -25,7 +25,11 @@ and by ``tests/test_stabilize.py`` on exact synthetic warps):
   the prediction is ORB's) and works in the box around the features only (the
   top of the frame is sky and wall); its result differs from a whole-frame pass
   by < 0.004 px. It is repeated once from its own result when that moved more
-  than ``retrack_px``.
+  than ``retrack_px``. (The coarse pass's RANSAC is ~0.7 ms of a 960x540 frame;
+  ``cv2.USAC_MAGSAC`` there was 4x cheaper and as accurate, but its estimates,
+  within 0.07 px of RANSAC's on a parked drive, turned
+  ``parked_heavy_compression_empty`` into a false alert in ``bench/detection.py``:
+  the detector reacts to such differences, so it was not taken.)
 - **Keyframes bound drift.** Each new keyframe passes its own error on. So
   when features leave the view the keyframe is *kept* and topped up from its
   own candidate corners that are in view now; a new keyframe is made only when
