@@ -58,10 +58,13 @@ _TRACKING = {
     "sharpness_alpha": ("EMA weight of the running sharpness level", 0.0, 1.0),
     "static_max_motion_px": ("image motion since the last tracked frame below this: STATIC, not tracked (full-res px)",
                              0.0, 10.0),
-    "static_check_max_px": ("last tracked frame moved less than this (full-res px): stillness checked, "
-                            "no coarse pass", 0.0, 1000.0),
+    "static_check_max_px": ("stillness checked only while the last tracked frame moved less than this (full-res px)",
+                            0.0, 1000.0),
+    "coarse_skip_max_px": ("last tracked frame moved less than this (full-res px): no coarse pass, still_features",
+                           0.0, 1000.0),
     "reacquire_orb": ("after a loss, also try ORB matching against the keyframe", None, None),
     "orb_features": ("ORB keypoints for re-acquisition and the orb tracker", 50, 10000),
+    "still_features": ("keyframe features tracked while nearly still (parked: the keyframe stays)", 8, 5000),
 }
 assert set(_TRACKING) == {f.name for f in fields(StabConfig)}
 

@@ -89,8 +89,10 @@ and by ``tests/test_stabilize.py`` on exact synthetic warps):
   returned unchanged with state STATIC (the ground sampler's map cache then
   hits) and nothing is tracked. Comparing with the last *tracked* frame, not the
   previous one, bounds the error by the threshold and lets a slow creep add up
-  until it is tracked. Otherwise, nearly still, the coarse pass is skipped (the
-  last estimate is as close as it would get). The sim's parked drives shake by
+  until it is tracked. Otherwise, while the last tracked frame moved less than
+  ``coarse_skip_max_px``, the coarse pass is skipped (the last estimate is as
+  close as it would get) and only ``still_features`` of the keyframe's features
+  are tracked (a standing car keeps its keyframe: no chain to feed). The sim's parked drives shake by
   0.2-0.5 px (idle vibration), which is motion: a threshold of 0.3 or 0.5 px
   made ~40-70% of their frames STATIC with a corner error still ~0.1 px, but the
   unstabilised shake then reached the ground patch and ``parked_standing``
@@ -148,9 +150,11 @@ class StabConfig:
     blur_ratio: float = 0.8  # x or y sharpness below this fraction of its running level: blurred
     sharpness_alpha: float = 0.05  # EMA weight of the running sharpness level
     static_max_motion_px: float = 0.15  # thumbnail motion since the last tracked frame below this (full-res px): STATIC
-    static_check_max_px: float = 2.0  # last tracked frame moved less than this: stillness check, and no coarse pass
+    static_check_max_px: float = 0.3  # stillness checked only while the last tracked frame moved less than this
+    coarse_skip_max_px: float = 2.0  # last tracked frame moved less than this: no coarse pass, still_features only
     reacquire_orb: bool = True  # after a loss, also try ORB matching against the keyframe
     orb_features: int = 800  # ORB keypoints for re-acquisition / the ORB tracker
+    still_features: int = 240  # features tracked while nearly still (the keyframe stays: fewer suffice)
 
     def __post_init__(self) -> None:
         if not 0.1 <= self.scale <= 1.0:
@@ -239,19 +243,25 @@ class _StillnessCheck:
     (or meaningless, which the caller treats as "moved") beyond.
     """
 
-    def __init__(self, ref: np.ndarray) -> None:
+    def __init__(self, ref: np.ndarray, coords: tuple[np.ndarray, np.ndarray]) -> None:
+        """``coords``: `_StillnessCheck.coords` of the thumbnail's shape (made once per stabiliser)."""
         h, w = ref.shape
         f = ref.astype(np.float32)
         gx = cv2.Sobel(f, cv2.CV_32F, 1, 0, ksize=3, scale=1 / 8)[1:-1, 1:-1].ravel()
         gy = cv2.Sobel(f, cv2.CV_32F, 0, 1, ksize=3, scale=1 / 8)[1:-1, 1:-1].ravel()
-        yy, xx = np.mgrid[1:h - 1, 1:w - 1].astype(np.float32)
-        xx = (xx.ravel() - w / 2) / (w / 2)  # centred and scaled: a well-conditioned system
-        yy = (yy.ravel() - h / 2) / (w / 2)
+        xx, yy = coords
         self.J = np.stack([gx, gx * xx, gx * yy, gy, gy * xx, gy * yy])  # (6, N)
         A = (self.J @ self.J.T).astype(np.float64)
         self.Ainv = np.linalg.inv(A) if np.linalg.cond(A) < 1e8 else None
         self.ref = f[1:-1, 1:-1].ravel()
         self.corners = np.array([[1, cx, cy] for cx in (-1.0, 1.0) for cy in (-h / w, h / w)])
+
+    @staticmethod
+    def coords(shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+        """Interior pixel coordinates of a thumbnail, centred and scaled by half its width (float32)."""
+        h, w = shape
+        yy, xx = np.mgrid[1:h - 1, 1:w - 1].astype(np.float32)
+        return (xx.ravel() - w / 2) / (w / 2), (yy.ravel() - h / 2) / (w / 2)  # a well-conditioned system
 
     def moved(self, img: np.ndarray) -> float:
         """Largest corner displacement of ``img`` relative to the reference, in its pixels (inf: no estimate)."""
@@ -324,6 +334,7 @@ class Stabilizer:
         self._since_valid = 0  # frames since the last valid one
         self._ref_thumb: np.ndarray | None = None  # thumbnail of the last tracked frame
         self._still_check: _StillnessCheck | None = None  # motion of a thumbnail from _ref_thumb (made lazily)
+        self._still_coords: tuple[np.ndarray, np.ndarray] | None = None  # its pixel coordinates (made once)
         self._motion_px = math.inf  # largest feature motion between the last two tracked frames (full px)
         self._prev_thumb: np.ndarray | None = None
         self._dup_run = 0
@@ -382,7 +393,7 @@ class Stabilizer:
                 res = self._track(img, small, G0)
         if not isinstance(res, tuple):
             return self._invalid(res)
-        G, n_feat, src, dst, inl = res
+        G, n_feat, src, dst, inl, keep = res
         H = self._kf.H @ np.linalg.inv(G) @ self._S
         H /= H[2, 2]
         why = self._implausible(H)
@@ -391,7 +402,8 @@ class Stabilizer:
         self._accept(G, H, src[inl], thumb, sharp)
         quality = self._quality(H, G, n_feat, src, dst, inl)
         self._last_quality = quality
-        self._kf.pts = np.ascontiguousarray(src[inl].reshape(-1, 1, 2), dtype=np.float32)
+        self._kf.pts = np.ascontiguousarray((src[inl] if keep is None else self._kf.pts[keep]).reshape(-1, 1, 2),
+                                            dtype=np.float32)
         if len(self._kf.pts) < cfg.kf_min_fraction * self._kf.n0:
             self._replenish(G, H)
         if self._needs_keyframe(G):
@@ -418,8 +430,9 @@ class Stabilizer:
     def _is_still(self, thumb: np.ndarray) -> bool:
         """The image has moved less than ``static_max_motion_px`` since the last tracked frame.
 
-        Checked only right after valid frames and while the camera was nearly still (a driving
-        car does not pay for it). The comparison is with the last *tracked* frame, whose
+        Checked only right after valid frames and while the last tracked frame moved less than
+        ``static_check_max_px`` (a driving or shaking car does not pay for it: ~0.8 ms per
+        tracked frame to set the check up). The comparison is with the last *tracked* frame, whose
         homography a STATIC frame repeats: the error is bounded by the threshold, and a slow
         creep adds up until it triggers tracking.
         """
@@ -427,7 +440,9 @@ class Stabilizer:
         if self._since_valid or self._motion_px >= cfg.static_check_max_px or self._ref_thumb is None:
             return False
         if self._still_check is None:
-            self._still_check = _StillnessCheck(self._ref_thumb)
+            if self._still_coords is None:
+                self._still_coords = _StillnessCheck.coords(self._ref_thumb.shape)
+            self._still_check = _StillnessCheck(self._ref_thumb, self._still_coords)
         return self._still_check.moved(thumb) * (self.shape[1] / thumb.shape[1]) < cfg.static_max_motion_px
 
     def _static(self) -> StabResult:
@@ -553,22 +568,31 @@ class Stabilizer:
         than ``retrack_px`` from where it started (re-acquisition, a jolt the coarse pass
         missed), the pre-warp was poor and the fine pass is repeated once from the new estimate.
         """
-        if self.cfg.tracker == "klt" and not self._nearly_still():
+        rows = None
+        if self.cfg.tracker == "klt" and self._nearly_still():
+            n = len(self._kf.pts)
+            rows = np.arange(0, n, max(1, math.ceil(n / self.cfg.still_features)))
+        elif self.cfg.tracker == "klt":
             G_pred = self._coarse(small, G_pred)
-        res = self._measure(img, G_pred)
+        res = self._measure(img, G_pred, rows)
         if (isinstance(res, tuple) and self.cfg.tracker == "klt"
                 and self._moved_px(res[0], G_pred, res[2][res[4]]) > self.cfg.retrack_px):
-            res = self._measure(img, res[0])
+            res = self._measure(img, res[0], rows)
         return res
 
     def _nearly_still(self) -> bool:
-        """The last tracked frame moved less than ``static_check_max_px``: the last estimate is
+        """The last tracked frame moved less than ``coarse_skip_max_px``: the last estimate is
         within a pixel or two, as close as the coarse pass would bring it (a parked car's idle
-        vibration), so the fine pass starts from it directly."""
-        return self._since_valid == 0 and self._motion_px < self.cfg.static_check_max_px
+        vibration), so the fine pass starts from it directly, with ``still_features`` of the
+        keyframe's features (the keyframe stays while the car stands: no chain to feed)."""
+        return self._since_valid == 0 and self._motion_px < self.cfg.coarse_skip_max_px
 
-    def _measure(self, img: np.ndarray, G_pred: np.ndarray):
-        """Correspondences keyframe -> img and the robust homography G, or a reason string."""
+    def _measure(self, img: np.ndarray, G_pred: np.ndarray, rows: np.ndarray | None = None):
+        """Correspondences keyframe -> img and the robust homography G, or a reason string.
+
+        KLT tracks the keyframe's features ``rows`` (all when None); the result's last item says
+        which keyframe features to keep: those not tracked, and the inliers (None for ORB).
+        """
         cfg = self.cfg
         kf = self._kf
         ph, pw = self._pshape
@@ -576,7 +600,8 @@ class Stabilizer:
             # Fine pass: KLT between the keyframe warped by the prediction and the frame. The
             # residual motion is then a small translation even when the view has deformed a
             # lot since the keyframe, which is what KLT's translational window measures well.
-            src = kf.pts
+            rows = np.arange(len(kf.pts)) if rows is None else rows
+            src = kf.pts[rows]
             init = cv2.perspectiveTransform(src, G_pred).astype(np.float32)
             # only the box around the features is warped and tracked in (its corner aligned to the
             # pyramid, so the KLT levels are those of the whole frame): the frame's top is sky and wall
@@ -617,7 +642,12 @@ class Stabilizer:
         s1, s2 = _local_scale(G, src[inl].mean(axis=0))
         if not (0.125 < s2 <= s1 < 8.0) or np.linalg.det(G[:2, :2]) <= 0:  # folded or collapsed
             return "degenerate homography"
-        return G, n, src, dst, inl
+        keep = None
+        if cfg.tracker == "klt":
+            keep = np.ones(len(kf.pts), bool)
+            keep[rows] = False
+            keep[rows[ok][inl]] = True
+        return G, n, src, dst, inl, keep
 
     def _coarse(self, small: np.ndarray, G_pred: np.ndarray) -> np.ndarray:
         """Cheap first estimate: a subset of features tracked on the half-size images.

@@ -55,5 +55,9 @@ stabilizer:
     # --- parked vehicle ---
     static_max_motion_px: 0.15  # a thumbnail (1/4 size) moved less than 0.15 px (full-res, affine fit) from the
                                 # last tracked frame: STATIC, that frame's H is repeated and nothing is tracked
-    static_check_max_px: 2.0    # the check runs only while the last tracked frame moved less than 2 px; then the
-                                # last estimate is as close as the coarse pass would get: the coarse pass is skipped
+    static_check_max_px: 0.3    # the check runs only while the last tracked frame moved less than 0.3 px (a car that
+                                # shakes more does not pay the ~0.8 ms of setting it up on every tracked frame)
+    coarse_skip_max_px: 2.0     # last tracked frame moved less than 2 px: its estimate is as close as the coarse pass
+                                # would get, so the coarse pass is skipped, and only still_features are tracked
+    still_features: 240         # (a standing car keeps its keyframe: no keyframe chain whose random walk more
+                                # features would shrink)
