@@ -4,12 +4,16 @@ Subscribes ``ground/patch`` (`GroundPatch`), publishes ``ground/residual``
 (`Residual`) for every patch. The exponential average in ground coordinates,
 the warm-up of new cells and the reset on a sudden global change are
 `vehicle_nlos.background.GroundBackground` (pure), and so is the optional
-texture-motion fit (which needs the region's ``rho_min``/``rho_max``: keep them
-equal to the stabilizer's); this shell maps parameters and messages. An invalid patch (stabilisation lost, corrupt frame) leaves the
-background untouched and gives an invalid residual.
+texture-motion fit; this shell maps parameters and messages. The observation
+region (``rho_min``/``rho_max``, which that fit needs) is the stabilizer's: it comes
+with every patch (``GroundPatch.rho_range``), so the two can never disagree. An
+invalid patch (stabilisation lost, corrupt frame) leaves the background untouched
+and gives an invalid residual.
 """
 
 from __future__ import annotations
+
+import dataclasses
 
 import numpy as np
 
@@ -35,8 +39,6 @@ class Background(Node):
                                      "homography error leaves on the floor texture"),
         "motion_sigma_cells": Param(_D.motion_sigma_cells, "scale of the background gradients for that fit (cells)",
                                     min=0.3, max=10.0),
-        "rho_min": Param(_D.rho_min, "observation region's inner radius (m): must equal the stabilizer's", min=0.0),
-        "rho_max": Param(_D.rho_max, "observation region's outer radius (m): must equal the stabilizer's", min=0.01),
     }
 
     def on_start(self) -> None:
@@ -51,6 +53,9 @@ class Background(Node):
             self.pub.publish(Residual(stamp=msg.stamp, seq=msg.seq, valid=False, values=z, mask=z.astype(bool),
                                       quality=msg.quality, counts=z.astype(np.int32)))
             return
+        if msg.rho_range is not None and msg.rho_range != (self.logic.rho_min, self.logic.rho_max):
+            self.log.info("observation region of the patches: rho %.2f..%.2f m", *msg.rho_range)
+            self.logic = dataclasses.replace(self.logic, rho_min=msg.rho_range[0], rho_max=msg.rho_range[1])
         r = self.logic.update(msg.values, msg.mask, msg.counts, msg.stamp)
         if r.reset:
             self.log.info("t=%.3f %s", msg.stamp, r.reason)

@@ -220,3 +220,37 @@ def test_bad_motion_parameters_are_one_clear_error():
         GroundBackground(rho_min=3.0, rho_max=0.3)
     with pytest.raises(ParameterError, match="motion_sigma_cells"):
         GroundBackground(motion_sigma_cells=0.0)
+
+
+def test_node_takes_the_observation_region_from_the_patches():
+    """The stabilizer owns the region: the background shell adopts the patches' rho range, so the two
+    parameter files cannot disagree (the texture-motion fit needs it)."""
+    from vehicle_nlos.msgs import GroundPatch
+    from vehicle_nlos.nodes.background import Background
+    from vehicle_nlos.runtime import DeterministicExecutor
+
+    ex = DeterministicExecutor()
+    node = ex.add_node(Background("background"))
+    residuals = []
+    ex.subscribe("/ground/residual", residuals.append)
+    ex.start()
+    assert (node.logic.rho_min, node.logic.rho_max) == (0.3, 3.0)  # the defaults until a patch says otherwise
+    values = np.full((8, 12), 100.0, np.float32)
+    mask = np.ones(values.shape, bool)
+    for k in range(3):
+        ex.publish("/ground/patch", GroundPatch(stamp=k / 30, seq=k, values=values, mask=mask, H=np.eye(3),
+                                                rho_range=(0.5, 2.5)))
+    ex.stop()
+    assert (node.logic.rho_min, node.logic.rho_max) == (0.5, 2.5)
+    assert len(residuals) == 3
+
+
+def test_stabilizer_patches_carry_their_region():
+    from pathlib import Path
+
+    from vehicle_nlos import drive, geometry
+
+    H = drive.load(Path(__file__).resolve().parents[1] / "sim_data" / "parked_empty" / "drive.yaml").image_to_ground
+    sampler = geometry.GroundSampler(geometry.Region(0.4, 2.0), (360, 640), H)
+    patch = sampler.patch(np.full((360, 640), 90, np.uint8), H, stamp=0.0, seq=0)
+    assert patch.rho_range == (0.4, 2.0)

@@ -469,4 +469,5 @@ class GroundSampler:
         values, mask, n = self.sample(image, H)
         return msgs.GroundPatch(stamp=stamp, seq=seq, valid=valid, values=values, mask=mask,
                                 H=np.asarray(H, dtype=np.float64), counts=self.counts(H),
-                                quality=quality or msgs.StabQuality(), n_pixels=n)
+                                quality=quality or msgs.StabQuality(), n_pixels=n,
+                                rho_range=(self.region.rho_min, self.region.rho_max))

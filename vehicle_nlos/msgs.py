@@ -96,6 +96,7 @@ class GroundPatch(Message):
     quality: StabQuality = field(default_factory=StabQuality)
     n_pixels: int = 0  # image pixels that fell in the observation region
     counts: np.ndarray | None = None  # int32 image pixels per cell (weights); None: 1 per mask cell
+    rho_range: tuple[float, float] | None = None  # (rho_min, rho_max) of the grid's observation region (m)
 
 
 @dataclass(slots=True, kw_only=True)

@@ -14,5 +14,3 @@ background:
                               # step statistic's null spread falls ~1.5x on the parked sim drives, but end to end
                               # the detector gained no lead and one negative drive alerted, so it is off
     motion_sigma_cells: 1.0   # scale of the background's gradient for that fit (Gaussian, cells)
-    rho_min: 0.3              # the observation region (m): must equal the stabilizer's (stabilizer.yaml)
-    rho_max: 3.0
