@@ -16,15 +16,9 @@ from vehicle_nlos.errors import SourceError
 from vehicle_nlos.nodes.camera_ingest import CameraIngest
 from vehicle_nlos.runtime import DeterministicExecutor
 
+from test_camera_files import read_all
+
 FPS = 30.0
-
-
-def read_all(source) -> list:
-    with source:
-        out = []
-        while (frame := source.read()) is not None:
-            out.append(frame)
-    return out
 
 
 def reader_threads() -> list[threading.Thread]:
