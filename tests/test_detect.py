@@ -189,7 +189,7 @@ def _broken(p: BearingProfile, how: str) -> BearingProfile:
 
 
 @pytest.mark.parametrize("how,fault", [("invalid", Fault.NONE), ("nan", Fault.CORRUPT_FRAME),
-                                       ("small", Fault.REGION_SMALL), ("lost", Fault.STAB_LOST)])
+                                       ("lost", Fault.STAB_LOST)])
 def test_invalid_input_is_unavailable_never_clear_and_rewarms(how, fault):
     cfg = DetectorConfig()
     profiles = make_profiles(approach, 150, seed=1)
@@ -203,6 +203,21 @@ def test_invalid_input_is_unavailable_never_clear_and_rewarms(how, fault):
         if d.stamp < t_back + cfg.rewarm_s - 1e-9:
             assert d.level == U and d.faults & Fault.STARTUP
     assert out[-1].level != U
+
+
+def test_a_small_region_is_unavailable_while_the_detector_keeps_learning_from_its_valid_profiles():
+    """A car driving toward the corner first sees a region too small to decide on: UNAVAILABLE with
+    REGION_SMALL, never CLEAR; the profiles are valid, so the filter and the null scale learn from them
+    and the detector is warm (no STARTUP) once the region is large enough."""
+    cfg = DetectorConfig()
+    profiles = make_profiles(None, 120)
+    small = [_broken(p, "small") if k < 60 else p for k, p in enumerate(profiles)]
+    out = run(small, cfg)
+    assert all(d.level == U and d.faults == Fault.REGION_SMALL and not d.valid for d in out[:60])
+    assert all(d.level == L for d in out[60:])
+    # an invalid spell of the same length (no profile to learn from) warms up from scratch afterwards
+    invalid = run([_broken(p, "invalid") if k < 60 else p for k, p in enumerate(profiles)], cfg)
+    assert invalid[60].level == U and invalid[60].faults & Fault.STARTUP
 
 
 def test_a_gap_in_the_stream_resets_and_rewarms():

@@ -11,7 +11,11 @@ Pipeline for one profile
    longer than ``max_gap_s``, or the warm-up after start (``warmup_s``) or after
    an outage (``rewarm_s``) give ``UNAVAILABLE`` with the matching fault bit.
    The detector never turns "could not see" into ``CLEAR``; an outage resets the
-   temporal filter, so stale evidence is never carried over a blind spell.
+   temporal filter, so stale evidence is never carried over a blind spell. A
+   region that is only too small (``REGION_SMALL``) on a valid profile is not an
+   outage: the filter and the null scales go on learning from it (a car driving
+   toward the corner sees the region grow), so the detector is warm once the
+   region is large enough to decide on.
 
 2. **Temporal integration (thesis A.2).** Each bearing bin b is a linear
    dynamic system with F = I (random walk): ``x_t = x_{t-1} + w``, measured by
@@ -398,6 +402,15 @@ class Detector:
         faults = self._input_faults(profile)
         if self._last_t is not None and (t - self._last_t > self.cfg.max_gap_s or t < self._last_t):
             self._reset_filter(startup=self._startup)  # outage or time jump: old evidence is stale
+        if faults == Fault.REGION_SMALL and profile.valid:
+            # too few pixels to decide on, but a valid profile: learn the filter and the null scale from it, so
+            # the detector is warm when the region has grown (a car driving toward the corner)
+            self._integrate(profile, t)
+            if self._avail_since is None:
+                self._avail_since = t
+            self.level = AlertLevel.UNAVAILABLE
+            self._track = None
+            return self._out(profile, AlertLevel.UNAVAILABLE, faults)
         if faults or not profile.valid:
             self._reset_filter(startup=self._startup)
             return self._out(profile, AlertLevel.UNAVAILABLE, faults)
