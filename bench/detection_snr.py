@@ -49,24 +49,21 @@ def profiles(name: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return np.array([p.stamp for p in ok]), np.asarray(ok[0].bearings_deg), np.stack([p.x for p in ok])
 
 
-def null_spread(x: np.ndarray, bearings: np.ndarray) -> float:
-    """Median over bins of the temporal spread of D (grey levels)."""
+def step_statistic(x: np.ndarray, bearings: np.ndarray) -> np.ndarray:
+    """The detector's matched-filter output D of every profile (rows of x), default guard and window."""
     cfg = DetectorConfig()
     bin_deg = float(np.median(np.diff(bearings)))
-    D = np.stack([step_filter(xi, math.radians(bin_deg), round(cfg.match_guard_deg / bin_deg),
-                              round(cfg.match_window_deg / bin_deg)) for xi in x])
-    return float(np.median(D.std(axis=0)))
+    guard, window = round(cfg.match_guard_deg / bin_deg), round(cfg.match_window_deg / bin_deg)
+    return np.stack([step_filter(xi, math.radians(bin_deg), guard, window) for xi in x])
 
 
 class Tests:
     """The three per-frame tests of the module docstring, with their null statistics from an empty drive."""
 
     def __init__(self, bearings: np.ndarray, x_empty: np.ndarray) -> None:
-        cfg = DetectorConfig()
+        self.bearings = bearings
         self.bin_rad = math.radians(float(np.median(np.diff(bearings))))
-        self.guard = round(math.radians(cfg.match_guard_deg) / self.bin_rad)
-        self.window = round(math.radians(cfg.match_window_deg) / self.bin_rad)
-        D = self.D(x_empty)
+        D = step_statistic(x_empty, bearings)
         self.D_mean = D.mean(axis=0)
         _, V = np.linalg.eigh(np.cov((D - self.D_mean).T))
         self.V = V[:, -MODES:]
@@ -80,9 +77,6 @@ class Tests:
         SiU = np.linalg.solve(S, U.T)
         self.W = SiU / np.sqrt(np.einsum("jk,kj->j", U, SiU))  # column k: the whitened test of a step at k
         self.scales = [self._raw(D).std(axis=0), self._projected(D).std(axis=0), self._white(C).std(axis=0)]
-
-    def D(self, x: np.ndarray) -> np.ndarray:
-        return np.stack([step_filter(xi, self.bin_rad, self.guard, self.window) for xi in x])
 
     def C(self, x: np.ndarray) -> np.ndarray:
         return np.cumsum(x, axis=1) * self.bin_rad
@@ -99,7 +93,7 @@ class Tests:
 
     def snr(self, x: np.ndarray) -> list[np.ndarray]:
         """Per-frame, per-bin z of the three tests (the empty drive's mean removed, its spread divided out)."""
-        D, C = self.D(x), self.C(x)
+        D, C = step_statistic(x, self.bearings), self.C(x)
         return [f(a) / s for f, a, s in zip((self._raw, self._projected, self._white), (D, D, C), self.scales)]
 
 
@@ -126,10 +120,10 @@ def main() -> None:
     args = ap.parse_args()
 
     print("null noise of the step statistic D (grey levels, median over bearing bins of its spread in time):")
-    for name in args.empty:
-        _, b, x = profiles(name)
-        print(f"  {name:34s} {null_spread(x, b):.3f}")
-    _, b, x_empty = profiles(args.empty[0])
+    empty = {name: profiles(name) for name in args.empty}
+    for name, (_, b, x) in empty.items():
+        print(f"  {name:34s} {float(np.median(step_statistic(x, b).std(axis=0))):.3f}")
+    _, b, x_empty = empty[args.empty[0]]
     tests = Tests(b, x_empty)
     print(f"\nper-frame SNR at the true bearing, nulls from {args.empty[0]}: D / D without the modes / whitened step in C")
     for name in args.drives:
