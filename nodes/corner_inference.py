@@ -10,7 +10,7 @@ and messages. Invalid in, invalid out: nothing unseen becomes "clear".
 from __future__ import annotations
 
 from vehicle_nlos.cornercam import CornerInference as InferenceLogic
-from vehicle_nlos.msgs import BearingProfile, Fault, Residual
+from vehicle_nlos.msgs import BearingProfile, Residual
 from vehicle_nlos.runtime import Node, Param
 
 _D = InferenceLogic()
@@ -57,6 +57,6 @@ class CornerInference(Node):
         self.pub.publish(BearingProfile(stamp=msg.stamp, seq=msg.seq, valid=p.valid, bearings_deg=p.bearings_deg,
                                         x=p.x, std=p.std, posterior_std=p.posterior_std, visible=p.visible,
                                         noise=p.noise, n_pixels=p.n_pixels, quality=msg.quality,
-                                        faults=msg.faults if not msg.valid else Fault.NONE))
+                                        faults=msg.faults))
 
 NODE = CornerInference

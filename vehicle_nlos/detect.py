@@ -402,21 +402,15 @@ class Detector:
         faults = self._input_faults(profile)
         if self._last_t is not None and (t - self._last_t > self.cfg.max_gap_s or t < self._last_t):
             self._reset_filter(startup=self._startup)  # outage or time jump: old evidence is stale
-        if faults == Fault.REGION_SMALL and profile.valid:
-            # too few pixels to decide on, but a valid profile: learn the filter and the null scale from it, so
-            # the detector is warm when the region has grown (a car driving toward the corner)
-            self._integrate(profile, t)
-            if self._avail_since is None:
-                self._avail_since = t
-            self.level = AlertLevel.UNAVAILABLE
-            self._track = None
-            return self._out(profile, AlertLevel.UNAVAILABLE, faults)
-        if faults or not profile.valid:
+        if (faults and faults != Fault.REGION_SMALL) or not profile.valid:
             self._reset_filter(startup=self._startup)
             return self._out(profile, AlertLevel.UNAVAILABLE, faults)
         z = self._integrate(profile, t)
         if self._avail_since is None:
             self._avail_since = t
+        if faults:  # REGION_SMALL alone: learn from the valid profile (the region grows as a car nears the corner)
+            self._track = None  # but decide nothing
+            return self._out(profile, AlertLevel.UNAVAILABLE, faults)
         warm = self.cfg.warmup_s if self._startup else self.cfg.rewarm_s
         if t - self._avail_since < warm - 1e-9:
             return self._out(profile, AlertLevel.UNAVAILABLE, Fault.STARTUP)
