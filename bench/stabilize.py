@@ -15,7 +15,7 @@ parked camera shakes, so those are scored too), prints (default settings, then t
 Errors score the tracking, not the drive's deliberate calibration error: the
 reference of frame t is the drive's H0 moved by the true motion,
 ``H0 @ inv(T_0) @ T_t``. Alternatives: USAC_MAGSAC vs RANSAC, KLT vs ORB matching,
-full vs half resolution.
+full vs half resolution, a 12 px margin from the edge of the ground.
 
 One run is one sample: the keyframe chain is a random walk, and a change of 1e-4 px
 in one estimate can move a keyframe by a frame and a drive's p95 by 2-3x. So the
@@ -59,6 +59,7 @@ VARIANTS = {
     "ransac": {"method": "ransac"},
     "orb matching": {"tracker": "orb"},
     "scale 0.5": {"scale": 0.5},
+    "mask margin 12 px": {"mask_margin_px": 12.0},
 }
 
 

@@ -183,6 +183,30 @@ def test_features_only_where_the_ground_is(moving):
     assert np.max(np.bincount(pts[:, 0] * 4 // W)) < 0.5 * len(pts)  # spread across the image
 
 
+def _off_ground_distance(Hg: np.ndarray) -> np.ndarray:
+    """Per pixel, the distance (px) to the nearest pixel that does not see the ground near the corner."""
+    vv, uu = np.mgrid[0:H, 0:W].astype(np.float64)
+    g = np.tensordot(Hg, np.stack([uu, vv, np.ones_like(uu)]), axes=1)
+    front = g[2] * np.sign(np.linalg.solve(Hg, [0.0, 0.0, 1.0])[2]) > 0
+    X, Y = g[0] / g[2], g[1] / g[2]
+    ground = front & ~((X < 0) & (Y < 0)) & (np.hypot(X, Y) < StabConfig().max_range_m)
+    return cv2.distanceTransform(ground.astype(np.uint8), cv2.DIST_L2, 5)
+
+
+def test_features_keep_the_margin_from_the_edge_of_the_ground(moving):
+    """A KLT window that reaches over the wall base or the horizon mixes in what is off the plane."""
+    frames, Ht = moving
+    dist = _off_ground_distance(Ht[0])
+    nearest = {}
+    for margin in (4.0, 12.0):
+        st = Stabilizer(Ht[0], frames[0].shape, StabConfig(mask_margin_px=margin))
+        st.update(frames[0])
+        pts = st._kf.pts.reshape(-1, 2).astype(int)
+        assert len(pts) > 100
+        nearest[margin] = float(dist[pts[:, 1], pts[:, 0]].min())
+    assert nearest[12.0] >= 8.0 > nearest[4.0]  # the mask's 4 px grid: within one step of the margin
+
+
 def _inject(kind: str, frames, Ht, at: int = 20, n: int = 8):
     f, h = list(frames), list(Ht)
     if kind == "black":

@@ -64,7 +64,17 @@ and by ``tests/test_stabilize.py`` on exact synthetic warps):
   building quadrant ``X<0, Y<0`` (the wall: a ray that meets the wall would meet
   the ground behind it), farther than ``max_range_m`` from the corner or in the
   bottom ``mask_bottom_px`` rows (the vehicle's bonnet) are masked: points off
-  the plane break a homography. Detections are bucketed on a ``grid`` so they
+  the plane break a homography. Features keep ``mask_margin_px`` from the edge
+  of that mask (at least one step of its 4 px grid). A KLT window that reaches
+  over the wall base mixes the wall's parallax into the feature's motion: on
+  ``moving_fast_approach`` (3 m/s) every keyframe hop then adds ~0.1 px of the
+  same sign and the corner drifts to 14 px. A 12 px margin cuts that drive's
+  median corner error 4.1 -> 2.4 px and the geometric mean over the 8 moving
+  drives x 3 start frames 0.78 -> 0.62 px (p95 2.94 -> 2.40 px, ground 1.90 ->
+  1.77 cm), but the drives that end near the corner lose the features next to
+  it (moving_standing 0.43 -> 0.66 px, moving_approach 0.27 -> 0.43 px) and
+  the detector's negatives moved (``parked_heavy_compression_empty`` alerted in
+  ``bench/detection.py``), so the default stays at the minimum, 4 px. Detections are bucketed on a ``grid`` so they
   cover the image.
 - **Robust estimate.** ``cv2.findHomography`` composed onto the keyframe's
   homography: ``H_t = H_key @ inv(G)``, ``G`` mapping keyframe to frame pixels.
@@ -140,6 +150,7 @@ class StabConfig:
     kf_min_fraction: float = 0.6  # top up (then if need be re-key) below this fraction of the keyframe's features
     kf_max_deform: float = 0.5  # new keyframe when G's local scale/shear departs from 1 by this
     max_range_m: float = 25.0  # features only on ground within this distance of the corner
+    mask_margin_px: float = 4.0  # features keep at least this far (processing px) from the edge of the ground
     mask_bottom_px: int = 0  # image rows hidden by the vehicle (bonnet), full-res px
     max_jump: float = 0.06  # max corner-pixel motion per frame, as a fraction of the image width
     max_scale_step: float = 0.08  # max relative change of ground scale at the corner per frame
@@ -222,12 +233,12 @@ def _match_gain(ref: np.ndarray, img: np.ndarray, pts: np.ndarray) -> np.ndarray
     """
     h, w = img.shape
     c = np.clip(np.rint(pts).astype(np.intp), 3, [w - 4, h - 4])
+    centre = c[:, 1] * w + c[:, 0]  # flat indices: one gather per image instead of a 2-D fancy index
     d = np.arange(-3, 4)
-    rows = (c[:, 1, None] + d)[:, :, None]
-    cols = (c[:, 0, None] + d)[:, None, :]
-    num = img[rows, cols].reshape(len(c), -1).sum(axis=1, dtype=np.float64)
-    den = ref[rows, cols].reshape(len(c), -1).sum(axis=1, dtype=np.float64)
-    ok = (den > 0) & (ref[c[:, 1], c[:, 0]] > 0)
+    idx = centre[:, None] + (d[:, None] * w + d).ravel()
+    num = img.ravel().take(idx).sum(axis=1, dtype=np.float64)  # integer sums: exact in any order
+    den = ref.ravel().take(idx).sum(axis=1, dtype=np.float64)
+    ok = (den > 0) & (ref.ravel().take(centre) > 0)
     gain = float(np.median(num[ok] / den[ok])) if ok.sum() >= 8 else 1.0
     return ref if abs(gain - 1.0) < 0.002 else cv2.convertScaleAbs(ref, alpha=gain)
 
@@ -500,7 +511,8 @@ class Stabilizer:
         X, Y = g[0] / wz, g[1] / wz
         ok = front & ~((X < 0) & (Y < 0)) & (np.hypot(X, Y) < cfg.max_range_m)
         ok &= vv.ravel() < ph * (1.0 - cfg.mask_bottom_px / self.shape[0])
-        coarse = cv2.erode(ok.reshape(uu.shape).astype(np.uint8), np.ones((3, 3), np.uint8))
+        r = max(1, math.ceil(cfg.mask_margin_px * pw / self._pshape[1] / step))  # the margin, in grid steps
+        coarse = cv2.erode(ok.reshape(uu.shape).astype(np.uint8), np.ones((2 * r + 1, 2 * r + 1), np.uint8))
         return cv2.resize(coarse, (pw, ph), interpolation=cv2.INTER_NEAREST)
 
     def _new_keyframe(self, img: np.ndarray, small: np.ndarray, Hp: np.ndarray, keep: np.ndarray) -> _Keyframe:
