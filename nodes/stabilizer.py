@@ -48,6 +48,7 @@ _TRACKING = {
     "kf_max_deform": ("re-key when the view has stretched this much since the keyframe", 0.01, 5.0),
     "max_range_m": ("features only on ground within this distance of the corner (m)", 1.0, 1000.0),
     "mask_margin_px": ("features keep this far from the edge of the ground (processing px)", 0.0, 200.0),
+    "mask_margin_moving_px": ("the same while the image moves (0 = mask_margin_px)", 0.0, 200.0),
     "mask_bottom_px": ("image rows hidden by the vehicle's bonnet (full-res px)", 0, 10000),
     "max_jump": ("largest corner-pixel motion per frame a vehicle can make (fraction of image width)", 0.001, 10.0),
     "max_scale_step": ("largest relative ground-scale change per frame", 0.001, 10.0),

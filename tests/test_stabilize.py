@@ -207,6 +207,24 @@ def test_features_keep_the_margin_from_the_edge_of_the_ground(moving):
     assert nearest[12.0] >= 8.0 > nearest[4.0]  # the mask's 4 px grid: within one step of the margin
 
 
+def test_the_moving_margin_applies_to_keyframes_made_while_the_image_moves(moving):
+    """``mask_margin_moving_px``: the wall's parallax needs a moving camera, so a parked one keeps
+    the narrow margin (and the features next to the corner)."""
+    frames, Ht = moving
+    st = Stabilizer(Ht[0], frames[0].shape, StabConfig(mask_margin_moving_px=12.0))
+    st.update(frames[0])
+    first = st._kf
+    pts = first.pts.reshape(-1, 2).astype(int)
+    assert _off_ground_distance(Ht[0])[pts[:, 1], pts[:, 0]].min() < 8.0  # made before any motion
+    for k in range(1, len(frames)):
+        assert st.update(frames[k]).valid
+        if st._kf is not first:
+            break
+    assert st._kf is not first, "the drive never made a second keyframe"
+    pts = st._kf.pts.reshape(-1, 2)
+    assert _off_ground_distance(Ht[k])[pts[:, 1].astype(int), pts[:, 0].astype(int)].min() >= 8.0
+
+
 def _inject(kind: str, frames, Ht, at: int = 20, n: int = 8):
     f, h = list(frames), list(Ht)
     if kind == "black":

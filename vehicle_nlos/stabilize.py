@@ -74,7 +74,15 @@ and by ``tests/test_stabilize.py`` on exact synthetic warps):
   1.77 cm), but the drives that end near the corner lose the features next to
   it (moving_standing 0.43 -> 0.66 px, moving_approach 0.27 -> 0.43 px) and
   the detector's negatives moved (``parked_heavy_compression_empty`` alerted in
-  ``bench/detection.py``), so the default stays at the minimum, 4 px. Detections are bucketed on a ``grid`` so they
+  ``bench/detection.py``), so the default stays at the minimum, 4 px. The bias
+  is parallax, which needs the camera to move: ``mask_margin_moving_px`` 12
+  applies the wide margin only while the image moves (parked drives stay
+  bit-identical) and keeps the near-corner features once the car stops:
+  0.62 / 2.44 px, 1.77 cm, with moving_standing 0.43 and moving_approach
+  0.31 px. It is off by default only because the detector then raised a false
+  APPROACHING on ``moving_walking_away`` (a noise track at z 2.9 with a bearing
+  rate of -6.8 deg/s: see detect.py's criterion, whose false-alarm rate is not
+  calibrated); turn it on once that is fixed. Detections are bucketed on a ``grid`` so they
   cover the image.
 - **Robust estimate.** ``cv2.findHomography`` composed onto the keyframe's
   homography: ``H_t = H_key @ inv(G)``, ``G`` mapping keyframe to frame pixels.
@@ -151,6 +159,7 @@ class StabConfig:
     kf_max_deform: float = 0.5  # new keyframe when G's local scale/shear departs from 1 by this
     max_range_m: float = 25.0  # features only on ground within this distance of the corner
     mask_margin_px: float = 4.0  # features keep at least this far (processing px) from the edge of the ground
+    mask_margin_moving_px: float = 0.0  # ... while the image moves (>= coarse_skip_max_px a frame); 0 = the same
     mask_bottom_px: int = 0  # image rows hidden by the vehicle (bonnet), full-res px
     max_jump: float = 0.06  # max corner-pixel motion per frame, as a fraction of the image width
     max_scale_step: float = 0.08  # max relative change of ground scale at the corner per frame
@@ -511,9 +520,16 @@ class Stabilizer:
         X, Y = g[0] / wz, g[1] / wz
         ok = front & ~((X < 0) & (Y < 0)) & (np.hypot(X, Y) < cfg.max_range_m)
         ok &= vv.ravel() < ph * (1.0 - cfg.mask_bottom_px / self.shape[0])
-        r = max(1, math.ceil(cfg.mask_margin_px * pw / self._pshape[1] / step))  # the margin, in grid steps
+        r = max(1, math.ceil(self._margin() * pw / self._pshape[1] / step))  # the margin, in grid steps
         coarse = cv2.erode(ok.reshape(uu.shape).astype(np.uint8), np.ones((2 * r + 1, 2 * r + 1), np.uint8))
         return cv2.resize(coarse, (pw, ph), interpolation=cv2.INTER_NEAREST)
+
+    def _margin(self) -> float:
+        """Margin (processing px) of the ground mask: ``mask_margin_moving_px`` while the image moves
+        (the last tracked frame moved at least ``coarse_skip_max_px``), else ``mask_margin_px``."""
+        cfg = self.cfg
+        moving = cfg.coarse_skip_max_px <= self._motion_px < math.inf
+        return cfg.mask_margin_moving_px if moving and cfg.mask_margin_moving_px > 0 else cfg.mask_margin_px
 
     def _new_keyframe(self, img: np.ndarray, small: np.ndarray, Hp: np.ndarray, keep: np.ndarray) -> _Keyframe:
         """A keyframe: candidate ground corners (kept points first) and a bucketed active subset.

@@ -34,9 +34,10 @@ stabilizer:
     kf_max_deform: 0.5      # re-key when the view has stretched 50% since the keyframe (pre-warped KLT copes)
     # --- where features may be (points off the ground plane break a homography) ---
     max_range_m: 25.0       # ground within 25 m of the corner; beyond, pixels are metres long and texture smears
-    mask_margin_px: 4.0     # features keep >= 4 px from the ground's edge; 12 px suits a car driving fast past
-                            # the corner (KLT windows off the wall base: moving_fast_approach 4.1 -> 2.4 px)
-                            # but loses the features next to the corner when it stops there (stabilize.py doc)
+    mask_margin_px: 4.0     # features keep >= 4 px from the ground's edge (wall base, horizon)
+    mask_margin_moving_px: 0.0  # the same while the image moves (0 = as above). 12 px: the KLT windows stay off
+                            # the wall's parallax (moving drives 0.78 -> 0.62 px, parked bit-identical), but the
+                            # detector then false-alerts on moving_walking_away (stabilize.py doc), so it is off
     mask_bottom_px: 0       # rows hidden by the vehicle's bonnet
     # --- failure detection: the output is invalid (LOST) until it re-acquires ---
     min_features: 30        # fewer features tracked
