@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import threading
 import time
 
@@ -13,71 +14,66 @@ from vehicle_nlos.msgs import AlertLevel, CanStatus, Detection, Residual
 from vehicle_nlos.runtime import Node, Param, ThreadedExecutor
 
 
-class Stage(Node):
-    """residual -> detection, recording the thread each message ran in and any overlap of its callbacks."""
+class _Checked(Node):
+    """A node that records the thread and seq of each message and counts overlapping callbacks."""
 
-    def on_start(self) -> None:
+    def _start_checks(self) -> None:
         self.threads: list[str] = []
         self.seqs: list[int] = []
         self.overlaps = 0
         self._running = threading.Lock()
-        self.pub = self.create_publisher("nlos/detection")
-        self.create_subscription("ground/residual", self.on_residual)
 
-    def _enter(self) -> None:
+    @contextlib.contextmanager
+    def _exclusive(self, seq: int | None = None):
+        """Run a callback body, counting it as an overlap if another callback of this node is running."""
         if not self._running.acquire(blocking=False):
-            self.overlaps += 1  # another callback of this node is running right now
+            self.overlaps += 1
             self._running.acquire()
-
-    def on_residual(self, msg: Residual) -> None:
-        self._enter()
         try:
-            self.threads.append(threading.current_thread().name)
-            self.seqs.append(msg.seq)
-            self.pub.publish(Detection(stamp=msg.stamp, seq=msg.seq, level=AlertLevel.CLEAR))
+            if seq is not None:
+                self.threads.append(threading.current_thread().name)
+                self.seqs.append(seq)
+            yield
         finally:
             self._running.release()
 
 
-class Sink(Node):
+class Stage(_Checked):
+    """residual -> detection, recording the thread each message ran in and any overlap of its callbacks."""
+
+    def on_start(self) -> None:
+        self._start_checks()
+        self.pub = self.create_publisher("nlos/detection")
+        self.create_subscription("ground/residual", self.on_residual)
+
+    def on_residual(self, msg: Residual) -> None:
+        with self._exclusive(msg.seq):
+            self.pub.publish(Detection(stamp=msg.stamp, seq=msg.seq, level=AlertLevel.CLEAR))
+
+
+class Sink(_Checked):
     """detection (depth 10, reliable) and a fast timer, all checked for overlap and order."""
 
     PARAMS = {"work_s": Param(0.0, "busy time per detection (s)", min=0.0),
               "period_s": Param(60.0, "timer period (s)", min=0.001)}
 
     def on_start(self) -> None:
-        self.threads: list[str] = []
-        self.seqs: list[int] = []
+        self._start_checks()
         self.ticks = 0
-        self.overlaps = 0
-        self._running = threading.Lock()
         self.pub = self.create_publisher("nlos/can_status")
         self.create_subscription("nlos/detection", self.on_detection)
         self.create_timer(self.param("period_s"), self.on_timer)
 
-    def _enter(self) -> None:
-        if not self._running.acquire(blocking=False):
-            self.overlaps += 1
-            self._running.acquire()
-
     def on_detection(self, msg: Detection) -> None:
-        self._enter()
-        try:
-            self.threads.append(threading.current_thread().name)
-            self.seqs.append(msg.seq)
+        with self._exclusive(msg.seq):
             if self.param("work_s"):
                 time.sleep(self.param("work_s"))
             self.pub.publish(CanStatus(stamp=msg.stamp, seq=msg.seq))
-        finally:
-            self._running.release()
 
     def on_timer(self) -> None:
-        self._enter()
-        try:
+        with self._exclusive():
             self.ticks += 1
             time.sleep(0.001)
-        finally:
-            self._running.release()
 
 
 def run_chain(inline: bool, frames: int = 40, sink_work: float = 0.0, sink_period: float = 60.0):

@@ -10,6 +10,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from videos import read_video
 
 from vehicle_nlos import drive as drive_format
 from vehicle_nlos.cli import main
@@ -55,13 +56,7 @@ def test_rendered_drive_follows_the_spec(tmp_path):
     d = drive_format.load(render_drive(sc, tmp_path / "out"))
     truth = drive_format.load_truth(d.truth_path)
     assert truth.frames == sc.frames == len(truth.people[0]["rows"]) == len(truth.camera)
-    cap = cv2.VideoCapture(str(d.video))
-    frames = []
-    while True:
-        ok, img = cap.read()
-        if not ok:
-            break
-        frames.append(img)
+    frames = read_video(d.video)
     assert len(frames) == truth.frames and frames[0].shape == (96, 128, 3)
     rows = truth.people[0]["rows"]
     assert [r["t"] for r in rows] == pytest.approx([k / 30 for k in range(truth.frames)], abs=1e-6)

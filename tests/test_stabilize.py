@@ -18,6 +18,7 @@ import cv2
 import numpy as np
 import pytest
 import yaml
+from videos import read_video
 
 from vehicle_nlos import drive as drive_format
 from vehicle_nlos import msgs
@@ -420,13 +421,7 @@ def _decoded(d: drive_format.Drive) -> tuple[list[np.ndarray], list[np.ndarray],
     The drive's H0 has a calibration error: scoring against ``M @ H_true`` scores the tracking only.
     """
     truth = drive_format.load_truth(d.truth_path)
-    cap = cv2.VideoCapture(str(d.video))
-    frames = []
-    while True:
-        ok, f = cap.read()
-        if not ok:
-            break
-        frames.append(cv2.cvtColor(f, cv2.COLOR_BGR2GRAY))
+    frames = read_video(d.video, grey=True)
     Ht = [truth.homography(k) for k in range(len(frames))]
     return frames, Ht, d.image_to_ground @ np.linalg.inv(Ht[0])
 
