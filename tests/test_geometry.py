@@ -206,7 +206,33 @@ def test_sampler_is_bit_identical_to_the_plain_formula(colour):
             assert values.dtype == np.float32 and np.array_equal(values, ref_values)
             # and the float32 arithmetic is the same to the bit (a pixel's cell only changes when it
             # lies within an ulp of a cell edge, so equal outputs alone would not show this)
-            (v0, v1, u0, u1), inside, psi, rho = sampler._region_pixels(H)
+            (v0, v1, u0, u1), inside, X, Yneg, r2 = sampler._region_pixels(H)
             ref_inside, ref_psi, ref_rho = reference_polar(sampler, H)
             assert np.array_equal(ref_inside[v0:v1, u0:u1], inside) and ref_inside.sum() == inside.sum()
-            assert np.array_equal(psi, ref_psi) and np.array_equal(rho, ref_rho)
+            assert np.array_equal(np.sqrt(r2), ref_rho)
+            n_psi = sampler.grid.n_psi
+            assert np.array_equal(sampler.grid.cell_index(g.binned_angle(X, Yneg, n_psi), ref_rho, inside=True),
+                                  sampler.grid.cell_index(ref_psi, ref_rho, inside=True))
+
+
+@pytest.mark.parametrize("n_bins", [90, 360, 1440])
+def test_binned_angle_bins_as_arctan2_does(n_bins):
+    """cv2.phase stays within PHASE_ERROR of the angle (the bound binned_angle relies on, checked on
+    this OpenCV build), and binned_angle puts every point in numpy arctan2's bin: a dense sweep, the
+    bin edges themselves and a float32 ulp either side of them, at radii from 1 mm to 1 km."""
+    import cv2
+
+    edges = np.arange(n_bins + 1) * (g.HALF_PI / n_bins)
+    sweep = np.linspace(0.0, g.HALF_PI, 400_001)
+    angles = np.concatenate([sweep, edges, np.nextafter(edges, 0), np.nextafter(edges, 2)])
+    for radius in (1e-3, 0.7, 3.0, 1e3):
+        a = (radius * np.sin(angles)).astype(np.float32)
+        b = (radius * np.cos(angles)).astype(np.float32)
+        exact = np.arctan2(a.astype(np.float64), b.astype(np.float64))
+        assert np.abs(cv2.phase(b, a).astype(np.float64) - exact).max() < g.PHASE_ERROR
+        psi = g.binned_angle(a, b, n_bins)
+        grid = g.PolarGrid(g.Region(), n_bins, 1)
+        rho = np.full(a.size, 1.0, np.float32)
+        assert np.array_equal(grid.cell_index(psi, rho, inside=True),
+                              grid.cell_index(np.arctan2(a, b), rho, inside=True))
+        assert np.abs(psi - exact).max() < g.PHASE_ERROR  # still the angle, not only its bin

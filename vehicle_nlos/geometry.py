@@ -57,6 +57,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
+import cv2
 import numpy as np
 import scipy.sparse
 
@@ -64,6 +65,7 @@ from vehicle_nlos import msgs
 from vehicle_nlos.errors import GeometryError
 
 HALF_PI = math.pi / 2
+PHASE_ERROR = 2.5e-4  # rad: bound on cv2.phase's error (its polynomial atan2: 1.67e-4 measured; a test checks)
 
 
 @dataclass(frozen=True, slots=True)
@@ -245,6 +247,24 @@ class PolarGrid:
         return cell
 
 
+def binned_angle(a: np.ndarray, b: np.ndarray, n_bins: int) -> np.ndarray:
+    """float32 ``arctan2(a, b)`` (radians) of first-quadrant points, as numpy's float32 arctan2 bins it.
+
+    The result falls in the same one of ``n_bins`` equal bins over 0..90 deg (`PolarGrid.cell_index`)
+    as ``np.arctan2(a, b)`` would, at a fraction of its cost: numpy's float32 arctan2 (scalar libm,
+    ~15-25 ns a point) was most of the per-frame maps of a moving camera, while ``cv2.phase`` (a SIMD
+    polynomial, ~0.5 ns) is within `PHASE_ERROR` of it. The points that leaves within that of a bin
+    edge (2 PHASE_ERROR / bin width of them: ~11% at 0.25 deg bins) get numpy's arctan2.
+    """
+    psi = cv2.phase(b, a)
+    scale = np.float32(n_bins / HALF_PI)
+    f = psi * scale
+    off = np.subtract(f, np.rint(f), out=f)
+    near = np.flatnonzero(np.abs(off, out=off) < np.float32(PHASE_ERROR * n_bins / HALF_PI))
+    psi[near] = np.arctan2(a[near], b[near])
+    return psi
+
+
 def psi_bin_centres(n_psi: int) -> np.ndarray:
     """Centres (radians) of ``n_psi`` equal psi bins over 0..90 deg: the psi of a grid column."""
     return (np.arange(n_psi) + 0.5) * (HALF_PI / n_psi)
@@ -291,11 +311,12 @@ class GroundSampler:
     Cost of a new ``H`` (a moving camera): the ground point of every pixel of
     the region's bounding box in float32, computed into preallocated buffers
     (allocating and page-faulting fresh temporaries cost as much as the
-    arithmetic); the angle and radius only for the pixels that pass the
+    arithmetic); the angle (`binned_angle`: cv2.phase, numpy's arctan2 only
+    next to a bin edge) and radius only for the pixels that pass the
     trigonometry-free region test; cell indices as ``intp`` (what ``bincount``
     and indexing want, no conversion) and ``1 / counts`` by table look-up.
-    The arithmetic is the same float32 operations in the same order as the
-    plain per-pixel formula, so the cells are bit-identical to it (tested).
+    The ground points are the same float32 operations in the same order as
+    the plain per-pixel formula, so the cells are bit-identical to it (tested).
     The buffers make a sampler single-caller (one node's thread), as its
     map cache already did.
     """
@@ -329,7 +350,7 @@ class GroundSampler:
         r = self.region
         size = self.cell_size
         if size is None:
-            (v0, _, u0, _), inside, _, _ = self._region_pixels(self.H0)
+            (v0, _, u0, _), inside, *_ = self._region_pixels(self.H0)
             if not inside.any():
                 raise GeometryError("no image pixel falls in the observation region")
             pv, pu = np.nonzero(inside)
@@ -363,8 +384,9 @@ class GroundSampler:
         v0, v1 = (min(max(x, 0), h) for x in (math.floor(v.min()), math.ceil(v.max()) + 1))
         return v0, v1, u0, u1
 
-    def _region_pixels(self, H: np.ndarray) -> tuple[tuple[int, int, int, int], np.ndarray, np.ndarray, np.ndarray]:
-        """Crop box ``(v0, v1, u0, u1)``, the crop's region-pixel mask, and those pixels' psi, rho.
+    def _region_pixels(self, H: np.ndarray) -> tuple[tuple[int, int, int, int], np.ndarray, np.ndarray, np.ndarray,
+                                                     np.ndarray]:
+        """Crop box ``(v0, v1, u0, u1)``, the crop's region-pixel mask, and those pixels' ``X``, ``-Y``, ``rho^2``.
 
         Exactly `pixels_to_ground` in float32 on the crop (same operations in
         the same order), written into reused buffers.
@@ -397,10 +419,8 @@ class GroundSampler:
         for op, a, bound in ((np.greater_equal, X, 0), (np.less_equal, Y, 0),
                              (np.greater_equal, r2, r.rho_min ** 2), (np.less_equal, r2, r.rho_max ** 2)):
             inside &= op(a, bound, out=test)
-        Xi, Yi, r2i = X[inside], Y[inside], r2[inside]
-        psi = np.arctan2(Xi, np.negative(Yi, out=Yi))
-        rho = np.sqrt(r2i, out=r2i)
-        return box, inside, psi, rho
+        Yi = Y[inside]
+        return box, inside, X[inside], np.negative(Yi, out=Yi), r2[inside]
 
     def _inverse_counts(self, counts: np.ndarray) -> np.ndarray:
         """float32 ``1 / counts`` (0 where a count is 0), looked up in a table of ``float32(1.0 / k)``."""
@@ -411,8 +431,8 @@ class GroundSampler:
         return self._inv_table[counts]
 
     def _compute_maps(self, H: np.ndarray) -> _Maps:
-        box, inside, psi, rho = self._region_pixels(H)
-        cell = self.grid.cell_index(psi, rho, inside=True)
+        box, inside, X, Yneg, r2 = self._region_pixels(H)
+        cell = self.grid.cell_index(binned_angle(X, Yneg, self.grid.n_psi), np.sqrt(r2, out=r2), inside=True)
         counts = np.bincount(cell, minlength=self.grid.n_psi * self.grid.n_rho)
         return _Maps(H=H, box=box, inside=inside, cell=cell, counts=counts.astype(np.int32).reshape(self.grid.shape),
                      inv_counts=self._inverse_counts(counts))
