@@ -142,20 +142,29 @@ def test_committed_drive_validates(scenario):
 
 
 def test_committed_lossless_drive_is_what_the_code_renders(tmp_path):
-    """The first frames of the committed FFV1 drive, re-rendered now, are identical pixel for pixel."""
+    """The first frames of the committed FFV1 drive, re-rendered now, are what was committed.
+
+    Bit for bit on the numpy build that rendered it; another build's SIMD kernels change the
+    last bit of the float arithmetic (1e-16 relative), which moves a grey level that was within
+    that of a rounding edge by one: allowed for at most 1 pixel in 10^4, nothing larger (a change
+    of the renderer moves most pixels).
+    """
     sc = load_scenario(ROOT / "scenarios" / "parked_approach_lossless.yaml")
     fresh = drive_format.load(render_drive(sc, tmp_path / "again", max_frames=3))
     committed = drive_format.load(ROOT / sc.name / "drive.yaml")
-    np.testing.assert_array_equal(fresh.image_to_ground, committed.image_to_ground)
+    np.testing.assert_allclose(fresh.image_to_ground, committed.image_to_ground, rtol=1e-13, atol=0)
     a, b = cv2.VideoCapture(str(fresh.video)), cv2.VideoCapture(str(committed.video))
     for _ in range(3):
         (ok_a, img_a), (ok_b, img_b) = a.read(), b.read()
         assert ok_a and ok_b
-        np.testing.assert_array_equal(img_a, img_b)
+        diff = np.abs(img_a[..., 0].astype(int) - img_b[..., 0].astype(int))  # grey: the channels are equal
+        assert diff.max() <= 1 and np.count_nonzero(diff) <= diff.size * 1e-4
     t_fresh = json.loads(fresh.truth_path.read_text())
     t_comm = json.loads(committed.truth_path.read_text())
     assert t_fresh["people"][0]["rows"] == t_comm["people"][0]["rows"][:3]
-    assert t_fresh["camera"] == t_comm["camera"][:3]
+    for got, want in zip(t_fresh["camera"], t_comm["camera"][:3], strict=True):
+        assert got["t"] == want["t"]
+        np.testing.assert_allclose(got["image_to_ground"], want["image_to_ground"], rtol=1e-13, atol=1e-18)
 
 
 def test_rendered_hidden_person_darkens_only_the_floor_that_sees_past_the_edge(tmp_path):
