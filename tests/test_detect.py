@@ -20,7 +20,7 @@ import math
 import numpy as np
 import pytest
 
-from vehicle_nlos.detect import Detector, DetectorConfig, step_filter, z_threshold
+from vehicle_nlos.detect import Detector, DetectorConfig, lasted, step_filter, z_threshold
 from vehicle_nlos.errors import ParameterError
 from vehicle_nlos.msgs import AlertLevel, BearingProfile, Fault, StabQuality, StabState
 
@@ -238,6 +238,16 @@ def test_health_is_passed_through():
 def test_threshold_follows_the_false_alarm_probability():
     assert z_threshold(1e-4, 45) > z_threshold(1e-2, 45) > z_threshold(1e-2, 1)
     assert z_threshold(0.05, 1) == pytest.approx(1.959964, abs=1e-5)
+
+
+def test_durations_count_whole_frames_despite_float_stamps():
+    """A track, hold or warm-up of N frame intervals lasts N / fps even though 150/30 - 141/30 < 0.3 in floats
+    (the 10th frame of a parked_approach track was refused APPROACHING by a rounding error)."""
+    fps = 30.0
+    assert 150 / fps - 141 / fps < 0.3
+    assert lasted(141 / fps, 150 / fps, 0.3) and not lasted(142 / fps, 150 / fps, 0.3)
+    assert all(lasted(k / fps, (k + 15) / fps, 0.5) for k in range(3000))
+    assert not any(lasted(k / fps, (k + 14) / fps, 0.5) for k in range(3000))
 
 
 @pytest.mark.parametrize("key,value", [("p_false_alarm", 0.0), ("p_false_alarm", 0.7), ("integration_s", 0.0),

@@ -146,6 +146,7 @@ _LOCALIZE = (2, 6)  # guard and window (bins) of the narrow step filter that pla
 _MAX_TAN_DEG = 88.0  # bearings are capped here before taking tan (tan 88 deg = 29)
 _MIN_TRACK_POINTS = 6  # associated frames a track needs before it may extrapolate or declare APPROACHING
 _SMOOTH_BINS = 1  # the null variance of D is pooled over +-1 neighbouring bin
+_SLACK_S = 1e-9  # slack of `lasted` (stamps are floats: 5.0 - 4.7 = 0.29999999999999982)
 
 
 @dataclass(frozen=True, slots=True)
@@ -197,6 +198,11 @@ class DetectorConfig:
         """A config from a parameter mapping (unknown keys are the caller's business)."""
         names = {f.name for f in fields(cls)}
         return cls(**{k: v for k, v in values.items() if k in names})
+
+
+def lasted(start: float, t: float, duration: float) -> bool:
+    """``t - start >= duration`` for float stamps (k / fps): 9 frames at 30 fps last 0.3 s, not 0.2999..."""
+    return t - start >= duration - _SLACK_S
 
 
 def z_threshold(p_false_alarm: float, n_bins: float) -> float:
@@ -313,9 +319,6 @@ class _Track:
         while self.hist and self.hist[0][0] < t - window:
             self.hist.popleft()
 
-    def age(self, t: float) -> float:
-        return 0.0 if self.t0 is None else t - self.t0
-
     def fits(self, tau: float) -> tuple[_Fit | None, _Fit | None]:
         """(bearing fit, ln-amplitude fit) over the window; weights = z^2 (inverse variance).
 
@@ -412,7 +415,7 @@ class Detector:
             self._track = None  # but decide nothing
             return self._out(profile, AlertLevel.UNAVAILABLE, faults)
         warm = self.cfg.warmup_s if self._startup else self.cfg.rewarm_s
-        if t - self._avail_since < warm - 1e-9:
+        if not lasted(self._avail_since, t, warm):
             return self._out(profile, AlertLevel.UNAVAILABLE, Fault.STARTUP)
         self._startup = False
         return self._decide(profile, t, z)
@@ -458,7 +461,7 @@ class Detector:
             self._P = (1.0 - gain) * self._P
         self._last_t = t
         bin_deg = float(np.median(np.diff(self._bearings)))
-        settling = t - self._filter_t0 < _SETTLE * cfg.integration_s - 1e-9
+        settling = not lasted(self._filter_t0, t, _SETTLE * cfg.integration_s)
         if not settling:
             scale_x, inst_x = self._null_x.update(self._m / np.sqrt(self._P), dt)
             # a bin far noisier than its peers (the wall edge, the prior's ends) would carry its noise
@@ -492,7 +495,7 @@ class Detector:
         if self._track is not None:
             b_fit, a_fit = self._track.fits(cfg.integration_s)
         approach = (detected and self._track is not None and b_fit is not None and a_fit is not None
-                    and self._track.age(t) >= cfg.min_track_s and len(self._track.hist) >= _MIN_TRACK_POINTS
+                    and lasted(self._track.t0, t, cfg.min_track_s) and len(self._track.hist) >= _MIN_TRACK_POINTS
                     and b_fit.slope < -cfg.approach_rate_dps
                     and b_fit.slope < -cfg.rate_sigma * b_fit.slope_se
                     and self._track.tan_rate(cfg.integration_s) <= cfg.max_tan_rate_per_s
@@ -501,7 +504,6 @@ class Detector:
             self._last_ok = t
 
         level = self.level
-        held = t - self._entered
         if level == AlertLevel.UNAVAILABLE:
             level = AlertLevel.CLEAR
         if level == AlertLevel.CLEAR and detected:
@@ -509,11 +511,11 @@ class Detector:
         if level == AlertLevel.MOTION:
             if approach:
                 level = AlertLevel.APPROACHING
-            elif t - self._last_det >= cfg.motion_hold_s and held >= cfg.motion_hold_s:
+            elif lasted(self._last_det, t, cfg.motion_hold_s) and lasted(self._entered, t, cfg.motion_hold_s):
                 level = AlertLevel.CLEAR
         elif level == AlertLevel.APPROACHING:
-            if t - self._last_ok >= cfg.approach_hold_s and held >= cfg.approach_hold_s:
-                level = AlertLevel.MOTION if t - self._last_det < cfg.motion_hold_s else AlertLevel.CLEAR
+            if lasted(self._last_ok, t, cfg.approach_hold_s) and lasted(self._entered, t, cfg.approach_hold_s):
+                level = AlertLevel.CLEAR if lasted(self._last_det, t, cfg.motion_hold_s) else AlertLevel.MOTION
         if level != self.level:
             self._entered = t
         self.level = level
