@@ -20,7 +20,7 @@ import math
 import numpy as np
 import pytest
 
-from vehicle_nlos.detect import Detector, DetectorConfig, lasted, step_filter, z_threshold
+from vehicle_nlos.detect import Detector, DetectorConfig, _Track, lasted, step_filter, z_threshold
 from vehicle_nlos.errors import ParameterError
 from vehicle_nlos.msgs import AlertLevel, BearingProfile, Fault, StabQuality, StabState
 
@@ -238,6 +238,24 @@ def test_health_is_passed_through():
 def test_threshold_follows_the_false_alarm_probability():
     assert z_threshold(1e-4, 45) > z_threshold(1e-2, 45) > z_threshold(1e-2, 1)
     assert z_threshold(0.05, 1) == pytest.approx(1.959964, abs=1e-5)
+
+
+def test_a_track_that_coasted_over_a_gap_is_not_a_significant_sweep():
+    """Two bursts of consecutive frames 0.37 s apart (a noise track of moving_walking_away with a 12 px
+    stabiliser margin: t, bearing, ln amplitude, z^2 as the detector had them) falling 3.6 deg: each
+    burst is as correlated within itself as any run of frames, so the slope's standard error is set by
+    the spacing of neighbouring samples, not by the mean spacing that the gap stretches (which made
+    this -6.4 +- 2.7 deg/s, 'significant', and a false APPROACHING)."""
+    hist = [(4.867, 53.125, -2.508, 9.613), (4.9, 54.142, -2.443, 8.107), (4.933, 54.415, -2.412, 7.626),
+            (5.3, 51.405, -2.595, 7.368), (5.333, 51.112, -2.515, 7.827), (5.367, 50.509, -2.432, 8.383),
+            (5.4, 50.54, -2.327, 9.403)]
+    cfg = DetectorConfig()
+    track = _Track(-1.0)
+    for t, b, ln_a, z2 in hist:
+        track.add(t, b, math.exp(ln_a), math.sqrt(z2), cfg.trend_window_s)
+    b_fit, _ = track.fits(cfg.integration_s)
+    assert b_fit.slope < -cfg.approach_rate_dps  # it does fall ...
+    assert b_fit.slope > -cfg.rate_sigma * b_fit.slope_se  # ... but not significantly
 
 
 def test_durations_count_whole_frames_despite_float_stamps():

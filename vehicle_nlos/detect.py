@@ -61,8 +61,9 @@ Pipeline for one profile
    dropped. Each associated frame adds (t, bearing [parabolic sub-bin peak],
    ln amplitude |D|) to a window of ``trend_window_s``; weighted least-squares
    lines give the bearing, the bearing rate (deg/s, with a standard error
-   inflated by sqrt(2 tau / dt) for the filter's serial correlation) and the
-   amplitude trend d(ln A)/dt. The wide filter's peak is pulled toward the
+   inflated by sqrt(2 tau / dt) for the filter's serial correlation, dt the
+   median spacing of neighbouring samples) and the amplitude trend
+   d(ln A)/dt. The wide filter's peak is pulled toward the
    corner by the opposite-sign trail the moving-average background keeps of a
    walker's recent bearings, so the *reported* bearing is the sharpest step of
    the target's sign, within the wide filter's reach, of a narrow step filter
@@ -324,13 +325,15 @@ class _Track:
 
         Samples come from a filter of time constant ``tau``: neighbours within ~2 tau are
         correlated, so the standard errors are inflated by sqrt(2 tau / dt) (AR(1) variance
-        inflation (1 + rho) / (1 - rho) ~ 2 tau / dt)."""
+        inflation (1 + rho) / (1 - rho) ~ 2 tau / dt), with dt the median spacing of neighbouring
+        samples: a track that coasted over a gap has bursts of consecutive frames, as correlated
+        as ever, and the mean spacing would count the gap as independent evidence."""
         if len(self.hist) < 3:
             return None, None
         a = np.asarray(self.hist)
         t = a[:, 0] - a[-1, 0]
         w = a[:, 3]
-        dt = (a[-1, 0] - a[0, 0]) / (len(a) - 1)
+        dt = float(np.median(np.diff(a[:, 0])))
         factor = math.sqrt(max(1.0, 2.0 * tau / max(dt, 1e-6)))
         return _line_fit(t, a[:, 1], w, factor), _line_fit(t, a[:, 2], w, factor)
 
