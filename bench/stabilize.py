@@ -15,7 +15,7 @@ parked camera shakes, so those are scored too), prints (default settings, then t
 Errors score the tracking, not the drive's deliberate calibration error: the
 reference of frame t is the drive's H0 moved by the true motion,
 ``H0 @ inv(T_0) @ T_t``. Alternatives: USAC_MAGSAC vs RANSAC, KLT vs ORB matching,
-full vs half resolution, a 12 px margin from the edge of the ground (always, or while moving).
+full vs half resolution, the ground-edge margin (4 px also while moving, or 12 px always).
 
 One run is one sample: the keyframe chain is a random walk, and a change of 1e-4 px
 in one estimate can move a keyframe by a frame and a drive's p95 by 2-3x. So the
@@ -59,8 +59,8 @@ VARIANTS = {
     "ransac": {"method": "ransac"},
     "orb matching": {"tracker": "orb"},
     "scale 0.5": {"scale": 0.5},
-    "mask margin 12 px": {"mask_margin_px": 12.0},
-    "mask margin 12 px while moving": {"mask_margin_moving_px": 12.0},
+    "mask margin 4 px while moving too": {"mask_margin_moving_px": 0.0},
+    "mask margin 12 px always": {"mask_margin_px": 12.0},
 }
 
 

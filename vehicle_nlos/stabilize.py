@@ -79,11 +79,10 @@ and by ``tests/test_stabilize.py`` on exact synthetic warps):
   applies the wide margin only while the image moves (parked drives stay
   bit-identical) and keeps the near-corner features once the car stops:
   0.62 / 2.44 px, 1.77 cm, with moving_standing 0.43 and moving_approach
-  0.31 px. It is off by default only because the detector then raised a false
-  APPROACHING on ``moving_walking_away`` (a noise track at z 2.9 with a bearing
-  rate of -6.8 deg/s: see detect.py's criterion, whose false-alarm rate is not
-  calibrated); turn it on once that is fixed. Detections are bucketed on a ``grid`` so they
-  cover the image.
+  0.31 px: the default. (It first raised a false APPROACHING on
+  ``moving_walking_away``: a noise track that coasted over a gap, whose bearing
+  rate the detector then over-trusted; fixed there.) Detections are bucketed on
+  a ``grid`` so they cover the image.
 - **Robust estimate.** ``cv2.findHomography`` composed onto the keyframe's
   homography: ``H_t = H_key @ inv(G)``, ``G`` mapping keyframe to frame pixels.
 - **Downscaling.** Tracking can run on an image downscaled by ``scale``; homographies
@@ -159,7 +158,7 @@ class StabConfig:
     kf_max_deform: float = 0.5  # new keyframe when G's local scale/shear departs from 1 by this
     max_range_m: float = 25.0  # features only on ground within this distance of the corner
     mask_margin_px: float = 4.0  # features keep at least this far (processing px) from the edge of the ground
-    mask_margin_moving_px: float = 0.0  # ... while the image moves (>= coarse_skip_max_px a frame); 0 = the same
+    mask_margin_moving_px: float = 12.0  # ... while the image moves (>= coarse_skip_max_px a frame); 0 = the same
     mask_bottom_px: int = 0  # image rows hidden by the vehicle (bonnet), full-res px
     max_jump: float = 0.06  # max corner-pixel motion per frame, as a fraction of the image width
     max_scale_step: float = 0.08  # max relative change of ground scale at the corner per frame

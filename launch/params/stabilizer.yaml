@@ -35,9 +35,8 @@ stabilizer:
     # --- where features may be (points off the ground plane break a homography) ---
     max_range_m: 25.0       # ground within 25 m of the corner; beyond, pixels are metres long and texture smears
     mask_margin_px: 4.0     # features keep >= 4 px from the ground's edge (wall base, horizon)
-    mask_margin_moving_px: 0.0  # the same while the image moves (0 = as above). 12 px: the KLT windows stay off
-                            # the wall's parallax (moving drives 0.78 -> 0.62 px, parked bit-identical), but the
-                            # detector then false-alerts on moving_walking_away (stabilize.py doc), so it is off
+    mask_margin_moving_px: 12.0 # ... and >= 12 px while the image moves: the KLT windows stay off the wall's
+                            # parallax (moving drives 0.78 -> 0.62 px; a parked car keeps 4 px, bit-identical)
     mask_bottom_px: 0       # rows hidden by the vehicle's bonnet
     # --- failure detection: the output is invalid (LOST) until it re-acquires ---
     min_features: 30        # fewer features tracked
