@@ -67,6 +67,10 @@ _TRACKING = {
     "reacquire_orb": ("after a loss, also try ORB matching against the keyframe", None, None),
     "orb_features": ("ORB keypoints for re-acquisition and the orb tracker", 50, 10000),
     "still_features": ("keyframe features tracked while nearly still (parked: the keyframe stays)", 8, 5000),
+    "predict_velocity": ("fine pass first from the constant-velocity prediction (no coarse pass when it holds)",
+                         None, None),
+    "predict_max_px": ("the prediction holds when the fine pass lands within this of it (full-res px)", 0.0, 1000.0),
+    "predict_retry_frames": ("tracked frames without a prediction after one failed (jolts, vibration)", 0, 100000),
 }
 assert set(_TRACKING) == {f.name for f in fields(StabConfig)}
 

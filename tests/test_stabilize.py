@@ -152,6 +152,37 @@ def test_moving_camera_is_tracked_to_a_tenth_of_a_pixel(moving):
     assert np.hypot(*(np.array(q.corner_px) - corner_px(Ht[-1]))) < 1.0
 
 
+def test_a_driving_car_is_predicted_and_a_shaking_one_goes_to_the_coarse_pass(monkeypatch):
+    """Constant velocity predicts a smoothly driving car's next view within a pixel or two, so the
+    coarse pass is skipped on every frame once the velocity is known, as accurately. Vibration breaks
+    the prediction; after a failed one the next ``predict_retry_frames`` go straight to the coarse pass
+    (no fine pass wasted on a prediction that keeps failing), and every frame is still tracked."""
+    coarse, predicted = [], []
+    orig_coarse, orig_predicted = Stabilizer._coarse, Stabilizer._predicted
+    monkeypatch.setattr(Stabilizer, "_coarse", lambda self, *a: coarse.append(self.frames) or orig_coarse(self, *a))
+
+    def spy(self):
+        G = orig_predicted(self)
+        if G is not None:
+            predicted.append(self.frames)
+        return G
+
+    monkeypatch.setattr(Stabilizer, "_predicted", spy)
+    frames, Ht = drive(60, speed=2.0, vib_deg=0.0)
+    _, res = run(frames, Ht)
+    err = [errors(r.H, h)[0] for r, h in zip(res, Ht)]
+    assert all(r.valid for r in res) and np.median(err) < 0.1
+    assert coarse == [2] and predicted == list(range(3, 61))  # frame 1 starts, 2 has no velocity yet
+    coarse.clear(), predicted.clear()
+    frames, Ht = drive(60, speed=2.0, vib_deg=0.3)
+    _, res = run(frames, Ht)
+    assert all(r.valid for r in res) and np.median([errors(r.H, h)[0] for r, h in zip(res, Ht)]) < 0.1
+    retry = StabConfig().predict_retry_frames
+    gaps = np.diff(predicted)  # 1 after a prediction that held; after one that failed, a pause
+    assert set(gaps) - {1} and all(g == 1 or g == retry + 1 for g in gaps)
+    assert len(coarse) >= 59 - len(predicted)
+
+
 def test_ransac_and_half_scale_also_track(moving):
     frames, Ht = moving
     for cfg in (StabConfig(method="ransac"), StabConfig(scale=0.5)):

@@ -30,6 +30,17 @@ and by ``tests/test_stabilize.py`` on exact synthetic warps):
   within 0.07 px of RANSAC's on a parked drive, turned
   ``parked_heavy_compression_empty`` into a false alert in ``bench/detection.py``:
   the detector reacts to such differences, so it was not taken.)
+- **Constant-velocity prediction** (``predict_velocity``). A driving car's
+  frame-to-frame motion changes little, so the last one applied again predicts
+  the next view better than the coarse pass does (moving sim drives: median
+  1.8-2.6 px from the final estimate against 2.5-4.7 px, whose long tail also
+  forced the repeat of the fine pass on 35-50% of frames). The fine pass starts
+  from it and the coarse pass is skipped, unless it fails or lands more than
+  ``predict_max_px`` away (a jolt, a reversal): then the coarse pass runs as
+  before, and after such a failure ``predict_retry_frames`` frames go straight
+  to it (vibration breaks constant velocity on nearly every frame). Measured
+  over the 8 moving drives x 6 start frames: corner median / p95 0.69 / 2.93 ->
+  0.63 / 2.65 px, ground 2.00 -> 1.87 cm, with 26% less stabiliser CPU.
 - **Keyframes bound drift.** Each new keyframe passes its own error on. So
   when features leave the view the keyframe is *kept* and topped up from its
   own candidate corners that are in view now; a new keyframe is made only when
@@ -174,6 +185,9 @@ class StabConfig:
     reacquire_orb: bool = True  # after a loss, also try ORB matching against the keyframe
     orb_features: int = 800  # ORB keypoints for re-acquisition / the ORB tracker
     still_features: int = 240  # features tracked while nearly still (the keyframe stays: fewer suffice)
+    predict_velocity: bool = True  # fine pass first from the constant-velocity prediction
+    predict_max_px: float = 6.0  # ... kept if it lands within this (full-res px) of it, else the coarse pass
+    predict_retry_frames: int = 15  # after a prediction failed (jolts, vibration), this many frames without one
 
     def __post_init__(self) -> None:
         if not 0.1 <= self.scale <= 1.0:
@@ -355,6 +369,10 @@ class Stabilizer:
         self._still_check: _StillnessCheck | None = None  # motion of a thumbnail from _ref_thumb (made lazily)
         self._still_coords: tuple[np.ndarray, np.ndarray] | None = None  # its pixel coordinates (made once)
         self._motion_px = math.inf  # largest feature motion between the last two tracked frames (full px)
+        self._last_Hp: np.ndarray | None = None  # image-to-ground (processing px) of the last tracked frame
+        self._last_tracked_at = -1  # its frame number (self.frames)
+        self._velocity: np.ndarray | None = None  # pixel motion between the last two tracked frames, if consecutive
+        self._predict_pause = 0  # tracked frames left without a prediction after one failed
         self._prev_thumb: np.ndarray | None = None
         self._dup_run = 0
         self._sharp_ref: np.ndarray | None = None  # running (x, y) sharpness of accepted frames
@@ -434,6 +452,12 @@ class Stabilizer:
         """Adopt a tracked frame: remember its pose, and whether the image moved since the last one."""
         cfg = self.cfg
         self._motion_px = self._moved_px(G, self._G, src_inl) if self._since_valid == 0 else math.inf
+        Hp = H @ self._Sinv
+        consecutive = self._last_Hp is not None and self.frames - self._last_tracked_at == 1
+        self._velocity = np.linalg.solve(Hp, self._last_Hp) if consecutive else None
+        if self._velocity is not None:
+            self._velocity /= self._velocity[2, 2]
+        self._last_Hp, self._last_tracked_at = Hp, self.frames
         self._G, self._H = G, H
         self._remember_corner(H)
         self._since_valid = 0
@@ -495,6 +519,7 @@ class Stabilizer:
             return self._invalid("too few ground features to start", features=0)
         self._G = np.eye(3)
         self._H = self._H0p @ self._S
+        self._last_Hp, self._last_tracked_at, self._velocity = self._H0p.copy(), self.frames, None
         self._ref_thumb = thumb
         self._still_check = None
         self._sharp_ref = sharp
@@ -596,16 +621,41 @@ class Stabilizer:
         missed), the pre-warp was poor and the fine pass is repeated once from the new estimate.
         """
         rows = None
+        res = None
         if self.cfg.tracker == "klt" and self._nearly_still():
             n = len(self._kf.pts)
             rows = np.arange(0, n, max(1, math.ceil(n / self.cfg.still_features)))
         elif self.cfg.tracker == "klt":
-            G_pred = self._coarse(small, G_pred)
-        res = self._measure(img, G_pred, rows)
+            predicted = self._predicted()
+            if predicted is not None:
+                res = self._measure(img, predicted, rows)
+                if isinstance(res, tuple) and self._moved_px(res[0], predicted, res[2][res[4]]) <= self.cfg.predict_max_px:
+                    G_pred = predicted
+                else:
+                    res = None
+                    self._predict_pause = self.cfg.predict_retry_frames
+            if res is None:
+                G_pred = self._coarse(small, G_pred)
+        if res is None:
+            res = self._measure(img, G_pred, rows)
         if (isinstance(res, tuple) and self.cfg.tracker == "klt"
                 and self._moved_px(res[0], G_pred, res[2][res[4]]) > self.cfg.retrack_px):
             res = self._measure(img, res[0], rows)
         return res
+
+    def _predicted(self) -> np.ndarray | None:
+        """Keyframe -> this frame by constant velocity: the last frame-to-frame motion applied again.
+
+        Only right after two consecutive tracked frames (no gap, loss or STATIC run between).
+        """
+        if self._predict_pause > 0:
+            self._predict_pause -= 1
+            return None
+        if not self.cfg.predict_velocity or self._velocity is None or self._since_valid:
+            return None
+        if self.frames - self._last_tracked_at != 1:
+            return None
+        return self._velocity @ self._G
 
     def _nearly_still(self) -> bool:
         """The last tracked frame moved less than ``coarse_skip_max_px``: the last estimate is

@@ -28,6 +28,11 @@ stabilizer:
     fine_levels: 0          # fine pass pyramid: it starts from the coarse estimate, within a few px (one level
                             # more while re-acquiring)
     retrack_px: 4.0         # fine pass moved the estimate this far from its start: repeat it once
+    predict_velocity: true  # start the fine pass from the last frame-to-frame motion applied again (constant
+                            # velocity); the coarse pass runs only when that fails or lands > predict_max_px away
+    predict_max_px: 6.0     # (the 0-level fine pass converges from about half its 15 px window)
+    predict_retry_frames: 15 # after a failed prediction (a jolt; vibration breaks constant velocity on every
+                            # frame) 15 tracked frames go straight to the coarse pass: no wasted fine pass
     # --- keyframes (drift) ---
     kf_min_fraction: 0.6    # features below 60% of the keyframe's initial count: top up from its candidates in
                             # view, and only if that fails make a new keyframe (each new keyframe adds its error)
