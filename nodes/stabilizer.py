@@ -142,6 +142,7 @@ class Stabilizer(Node):
                 self.log.debug("t=%.3f invalid: %s", msg.stamp, r.reason)
             return self._publish_invalid(msg, r.H, r.quality)
         self.pub.publish(self.sampler.patch(img, r.H, stamp=msg.stamp, seq=msg.seq, quality=r.quality))
+        self.tracker.maintain()  # after the patch's chain to the CAN alert: the next frame needs it, not this one
 
     def _publish_invalid(self, msg: msgs.Image, H: np.ndarray, quality: msgs.StabQuality) -> None:
         shape = self.sampler.grid.shape if self.sampler is not None else (0, 0)

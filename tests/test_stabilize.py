@@ -152,6 +152,23 @@ def test_moving_camera_is_tracked_to_a_tenth_of_a_pixel(moving):
     assert np.hypot(*(np.array(q.corner_px) - corner_px(Ht[-1]))) < 1.0
 
 
+def test_keyframe_upkeep_can_wait_until_after_the_result_is_used(moving):
+    """`maintain` (topping up features, new keyframes) may run after the frame's result was used or
+    be left to the next `update`: the homographies are the same to the bit either way."""
+    frames, Ht = moving
+    eager = Stabilizer(Ht[0], frames[0].shape)
+    lazy = Stabilizer(Ht[0], frames[0].shape)
+    made = 0
+    for k, f in enumerate(frames):
+        before = eager._kf
+        a = eager.skip() if k == 40 else eager.update(f)  # and across a skipped frame
+        eager.maintain()
+        made += eager._kf is not before and k > 0
+        b = lazy.skip() if k == 40 else lazy.update(f)
+        assert a.valid == b.valid and np.array_equal(a.H, b.H)
+    assert made >= 2  # the drive re-keys, so the upkeep was exercised
+
+
 def test_a_driving_car_is_predicted_and_a_shaking_one_goes_to_the_coarse_pass(monkeypatch):
     """Constant velocity predicts a smoothly driving car's next view within a pixel or two, so the
     coarse pass is skipped on every frame once the velocity is known, as accurately. Vibration breaks
@@ -250,6 +267,7 @@ def test_the_moving_margin_applies_to_keyframes_made_while_the_image_moves(movin
     assert _off_ground_distance(Ht[0])[pts[:, 1], pts[:, 0]].min() < 8.0  # made before any motion
     for k in range(1, len(frames)):
         assert st.update(frames[k]).valid
+        st.maintain()  # the keyframe upkeep of frame k (update runs it at the next frame otherwise)
         if st._kf is not first:
             break
     assert st._kf is not first, "the drive never made a second keyframe"

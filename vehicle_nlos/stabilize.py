@@ -377,6 +377,7 @@ class Stabilizer:
         self._dup_run = 0
         self._sharp_ref: np.ndarray | None = None  # running (x, y) sharpness of accepted frames
         self._last_quality = msgs.StabQuality()
+        self._upkeep: tuple | None = None  # (G, H, image, half image, inlier positions) of a frame not yet maintained
         self.frames = 0  # frames seen
         self.tracked = 0  # frames on which the tracker ran (not skipped as STATIC or rejected early)
 
@@ -387,6 +388,7 @@ class Stabilizer:
 
     def skip(self, reason: str = "no usable image") -> StabResult:
         """A frame that could not be used (corrupt, missing): invalid, and counts as elapsed time."""
+        self.maintain()
         self.frames += 1
         return self._invalid(reason)
 
@@ -396,6 +398,7 @@ class Stabilizer:
         ``dropped`` is how many frames the source lost before this one: they widen the
         motion allowed since the last valid frame.
         """
+        self.maintain()
         self.frames += 1
         if dropped > 0:
             self._since_valid += int(dropped)
@@ -441,11 +444,25 @@ class Stabilizer:
         self._last_quality = quality
         self._kf.pts = np.ascontiguousarray((src[inl] if keep is None else self._kf.pts[keep]).reshape(-1, 1, 2),
                                             dtype=np.float32)
-        if len(self._kf.pts) < cfg.kf_min_fraction * self._kf.n0:
+        self._upkeep = (G, H, img, small, dst[inl])
+        return StabResult(H.copy(), quality, True)
+
+    def maintain(self) -> None:
+        """The keyframe upkeep of the last tracked frame: top its features up, or make a new keyframe.
+
+        The next frame needs it, the last frame's result does not, so a caller with a deadline runs
+        it after using that result (the stabiliser node: after publishing the ground patch, whose
+        chain to the CAN alert then does not wait for it; a new keyframe is ~3 ms at 960x540).
+        `update` and `skip` run it first if the caller did not: the results are the same either way.
+        """
+        if self._upkeep is None:
+            return
+        G, H, img, small, inlier_dst = self._upkeep
+        self._upkeep = None
+        if len(self._kf.pts) < self.cfg.kf_min_fraction * self._kf.n0:
             self._replenish(G, H)
         if self._needs_keyframe(G):
-            self._make_keyframe(img, small, dst[inl])
-        return StabResult(H.copy(), quality, True)
+            self._make_keyframe(img, small, inlier_dst)
 
     def _accept(self, G: np.ndarray, H: np.ndarray, src_inl: np.ndarray, thumb: np.ndarray,
                 sharp: np.ndarray) -> None:
