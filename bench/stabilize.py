@@ -19,10 +19,11 @@ full vs half resolution, the ground-edge margin (4 px also while moving, or 12 p
 
 One run is one sample: the keyframe chain is a random walk, and a change of 1e-4 px
 in one estimate can move a keyframe by a frame and a drive's p95 by 2-3x. So the
-default is also scored from start frames 0, 7 and 14 (the start homography moved
-by the true motion) on the drives whose camera moves; the summary line is the
-geometric mean over those drives of each figure's mean over the start frames:
-compare settings on it, not on one drive's run.
+default is also scored from start frames 0, 3, 7, 10, 14 and 17 (the start
+homography moved by the true motion) on the drives whose camera moves; the summary
+line is the geometric mean over those drives of each figure's mean over the start
+frames: compare settings on it, not on one drive's run. (Even that moves by ~10%
+with the choice of start frames: 0, 7, 14 gave 0.57 px where 0..17 give 0.63.)
 
 Speed: the first moving drive's video, and the first parked one's, are upscaled to
 960x540 and 1280x720 and re-encoded (H.264 CRF 18, PyAV); printed are decode-only
@@ -104,7 +105,7 @@ def score(frames, truth, H0, cfg: StabConfig, fps: float) -> dict:
             "drift": ce[k10], "drift_t": k10 / fps, "valid": np.mean(valid), "inview": iv.mean()}
 
 
-START_FRAMES = (0, 7, 14)
+START_FRAMES = (0, 3, 7, 10, 14, 17)
 
 
 def spread(frames, truth, H0, fps: float) -> dict:
