@@ -105,6 +105,8 @@ def test_approaching_pedestrian_is_flagged_before_the_corner_with_its_bearing(se
     assert d.bearing_rate_dps < -4.0 and 0.0 < d.confidence <= 1.0 and d.snr > 0
     assert d.amplitude > 0 and math.isfinite(d.amplitude_trend_per_s)
     assert all(x.level != A_ for x in dets if x.stamp < 3.0)  # nothing before the person is detectable
+    # hysteresis: the alert holds while the person keeps coming, up to the wall edge
+    assert all(x.level == A_ for x in dets if t_app <= x.stamp <= 5.7)
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
@@ -320,3 +322,25 @@ def test_negative_sim_drive_through_the_whole_graph_never_approaches(tmp_path):
     assert score.max_gap_s <= evaluate.MAX_GAP_S
     assert alerts[0].level == U
     assert alerts[-1].level == L and score.frac_unavailable < 0.5
+
+
+def test_approaching_sim_drive_through_the_whole_graph_is_flagged_a_second_ahead_and_held(tmp_path):
+    """parked_approach replayed camera -> CAN: APPROACHING at least 1 s before the person emerges,
+    and, once raised, held without a gap until they do (the exit hysteresis: a target still detected
+    whose bearing still falls keeps the alert even when its sweep is not significant in every window)."""
+    from pathlib import Path
+
+    from vehicle_nlos import evaluate
+    from vehicle_nlos.drive import load_truth
+    from vehicle_nlos.replay import replay
+
+    drive = Path(__file__).resolve().parents[1] / "sim_data" / "parked_approach" / "drive.yaml"
+    if not drive.exists():
+        pytest.skip("sim_data/parked_approach is not rendered in this checkout")
+    log = tmp_path / "can.log"
+    replay(drive, can_log=log)
+    alerts = evaluate.read_alerts(log)
+    truth = load_truth(drive.parent / "truth.json")
+    score = evaluate.score_drive(alerts, truth, "parked_approach", evaluate.load_expect(drive.parent / "truth.json"))
+    assert score.approaching and score.lead_s >= 1.0 and score.bad_crc == 0
+    assert all(a.level == A_ for a in alerts if score.t_first_approach < a.t <= score.t_emerge)

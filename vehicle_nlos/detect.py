@@ -114,7 +114,11 @@ entering). ``MOTION -> APPROACHING`` when the approach criterion holds (this
 may happen in the frame that enters MOTION); ``APPROACHING`` is held at least
 ``approach_hold_s`` and left only after the criterion has failed for
 ``approach_hold_s`` (to ``MOTION`` or, if nothing is detected any more,
-``CLEAR``). Any unavailable frame goes to ``UNAVAILABLE`` at once; after it
+``CLEAR``). Its exit is looser than its entry: while APPROACHING, a target that
+is still detected and whose fitted bearing rate is still negative counts as
+the criterion holding (parked_approach otherwise fell back to MOTION for the
+last 0.4 s before the person emerged, when one window's sweep was not
+significant). Any unavailable frame goes to ``UNAVAILABLE`` at once; after it
 the detector warms up again.
 
 ``confidence`` is a monotone 0..1 score for the reported level, not a
@@ -503,7 +507,10 @@ class Detector:
                     and b_fit.slope < -cfg.rate_sigma * b_fit.slope_se
                     and self._track.tan_rate(cfg.integration_s) <= cfg.max_tan_rate_per_s
                     and a_fit.slope > cfg.min_growth_per_s - cfg.growth_sigma * a_fit.slope_se)
-        if approach:
+        # hysteresis: once APPROACHING, a target that is still detected and whose bearing still falls
+        # (not necessarily significantly) keeps it
+        keeps = (self.level == AlertLevel.APPROACHING and detected and b_fit is not None and b_fit.slope < 0.0)
+        if approach or keeps:
             self._last_ok = t
 
         level = self.level
