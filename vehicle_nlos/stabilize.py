@@ -633,9 +633,11 @@ class Stabilizer:
     def _track(self, img: np.ndarray, small: np.ndarray, G_pred: np.ndarray):
         """Homography keyframe -> img with its correspondences, or the reason it failed.
 
-        KLT: a coarse estimate, then the fine pass from it; when the fine estimate lands more
-        than ``retrack_px`` from where it started (re-acquisition, a jolt the coarse pass
-        missed), the pre-warp was poor and the fine pass is repeated once from the new estimate.
+        KLT: the fine pass from the constant-velocity prediction when there is one and it holds
+        (lands within ``predict_max_px`` of it), else a coarse estimate and the fine pass from
+        that; when the fine estimate lands more than ``retrack_px`` from where it started
+        (re-acquisition, a jolt the coarse pass missed), the pre-warp was poor and the fine pass
+        is repeated once from the new estimate.
         """
         rows = None
         res = None
