@@ -301,23 +301,30 @@ def test_node_shell_publishes_a_detection_per_profile_with_parameters_from_the_f
     assert seen[0].level == U and any(d.level == A_ for d in seen)
 
 
-def test_negative_sim_drive_through_the_whole_graph_never_approaches(tmp_path):
-    """parked_empty replayed camera -> CAN: the decoded NLOS_ALERT log never says APPROACHING,
-    says UNAVAILABLE (not CLEAR) while warming up, then CLEAR, with no heartbeat gap."""
+def _replay_sim_drive(name: str, tmp_path):
+    """Replay ``sim_data/<name>`` camera -> CAN; its decoded NLOS_ALERT frames and their evaluation.md score."""
     from pathlib import Path
 
     from vehicle_nlos import evaluate
     from vehicle_nlos.drive import load_truth
     from vehicle_nlos.replay import replay
 
-    drive = Path(__file__).resolve().parents[1] / "sim_data" / "parked_empty" / "drive.yaml"
+    drive = Path(__file__).resolve().parents[1] / "sim_data" / name / "drive.yaml"
     if not drive.exists():
-        pytest.skip("sim_data/parked_empty is not rendered in this checkout")
+        pytest.skip(f"sim_data/{name} is not rendered in this checkout")
     log = tmp_path / "can.log"
     replay(drive, can_log=log)
     alerts = evaluate.read_alerts(log)
-    score = evaluate.score_drive(alerts, load_truth(drive.parent / "truth.json"), "parked_empty",
-                                 evaluate.load_expect(drive.parent / "truth.json"))
+    truth = drive.parent / "truth.json"
+    return alerts, evaluate.score_drive(alerts, load_truth(truth), name, evaluate.load_expect(truth))
+
+
+def test_negative_sim_drive_through_the_whole_graph_never_approaches(tmp_path):
+    """parked_empty replayed camera -> CAN: the decoded NLOS_ALERT log never says APPROACHING,
+    says UNAVAILABLE (not CLEAR) while warming up, then CLEAR, with no heartbeat gap."""
+    from vehicle_nlos import evaluate
+
+    alerts, score = _replay_sim_drive("parked_empty", tmp_path)
     assert not score.approaching and score.clean and score.bad_crc == 0
     assert score.max_gap_s <= evaluate.MAX_GAP_S
     assert alerts[0].level == U
@@ -328,19 +335,6 @@ def test_approaching_sim_drive_through_the_whole_graph_is_flagged_a_second_ahead
     """parked_approach replayed camera -> CAN: APPROACHING at least 1 s before the person emerges,
     and, once raised, held without a gap until they do (the exit hysteresis: a target still detected
     whose bearing still falls keeps the alert even when its sweep is not significant in every window)."""
-    from pathlib import Path
-
-    from vehicle_nlos import evaluate
-    from vehicle_nlos.drive import load_truth
-    from vehicle_nlos.replay import replay
-
-    drive = Path(__file__).resolve().parents[1] / "sim_data" / "parked_approach" / "drive.yaml"
-    if not drive.exists():
-        pytest.skip("sim_data/parked_approach is not rendered in this checkout")
-    log = tmp_path / "can.log"
-    replay(drive, can_log=log)
-    alerts = evaluate.read_alerts(log)
-    truth = load_truth(drive.parent / "truth.json")
-    score = evaluate.score_drive(alerts, truth, "parked_approach", evaluate.load_expect(drive.parent / "truth.json"))
+    alerts, score = _replay_sim_drive("parked_approach", tmp_path)
     assert score.approaching and score.lead_s >= 1.0 and score.bad_crc == 0
     assert all(a.level == A_ for a in alerts if score.t_first_approach < a.t <= score.t_emerge)
