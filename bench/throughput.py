@@ -362,7 +362,7 @@ def with_callback_timing(cls: type, work: dict[int, float]) -> type:
     so a frame's latency splits into the nodes' own time for it and the time it waited."""
 
     class Timed(cls):
-        def create_subscription(self, topic, callback):
+        def create_subscription(self, topic, callback, **kwargs):
             @functools.wraps(callback)
             def timed(msg) -> None:
                 t0 = time.perf_counter()
@@ -371,7 +371,7 @@ def with_callback_timing(cls: type, work: dict[int, float]) -> type:
                 finally:
                     work[msg.seq] = work.get(msg.seq, 0.0) + time.perf_counter() - t0
 
-            return super().create_subscription(topic, timed)
+            return super().create_subscription(topic, timed, **kwargs)
 
     Timed.__name__ = Timed.__qualname__ = f"Timed{cls.__name__}"
     return Timed
@@ -403,6 +403,8 @@ def latency(drive_yaml: Path, launch_file: Path | None, seconds: float, inline: 
     work: dict[int, float] = {}
     timed_specs = []
     for spec in specs:
+        if spec.name == "stabilizer":  # live, as in launch/vehicle.launch.yaml: no child process to wait for
+            spec = dataclasses.replace(spec, params={**spec.params, "tracker_process": False})
         cls = registry.resolve(spec.pkg, spec.exec)
         if not issubclass(cls, SourceNode):
             exec_name = f"timed_{spec.exec}"

@@ -23,6 +23,8 @@ launch:
     param:
     - {from: "$(var params)/stabilizer.yaml"}
     - {name: drive, value: "$(var drive)"}
+    # replay: track frame k+1 in a child process while frame k goes through the graph (same outputs)
+    - {name: tracker_process, value: true}
 - node:
     pkg: vehicle_nlos
     exec: background

@@ -11,6 +11,7 @@ cannot see give an invalid patch (quality state LOST): never a silent "all clear
 
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import fields
 
 import cv2
@@ -21,7 +22,8 @@ from vehicle_nlos import msgs
 from vehicle_nlos.errors import GeometryError, ParameterError
 from vehicle_nlos.geometry import GroundSampler, Region
 from vehicle_nlos.runtime import Node, Param
-from vehicle_nlos.stabilize import StabConfig, Stabilizer as Tracker
+from vehicle_nlos.stabilize import StabConfig, StabResult, Stabilizer as Tracker
+from vehicle_nlos.stabilize_process import TrackerProcess
 
 _D = StabConfig()
 _R = Region()
@@ -93,6 +95,8 @@ class Stabilizer(Node):
                                  type=list),
         "rho_min": Param(_R.rho_min, "observation region: inner radius (m) around the corner", min=0.0),
         "rho_max": Param(_R.rho_max, "observation region: outer radius (m)", min=0.01),
+        "tracker_process": Param(False, "track in a child process; on the deterministic executor (replay) it "
+                                        "tracks the next frame while this one is sampled and inferred"),
         **{name: _param(name) for name in _TRACKING},
     }
 
@@ -100,11 +104,19 @@ class Stabilizer(Node):
         self.H0 = self._first_homography()
         self.region = Region(self.param("rho_min"), self.param("rho_max"))
         self.config = StabConfig.from_params({name: self.param(name) for name in _TRACKING})
-        self.tracker: Tracker | None = None
+        self.tracker: Tracker | TrackerProcess | None = None
         self.sampler: GroundSampler | None = None
         self.broken = ""  # why the region cannot be sampled (then every patch is invalid)
+        self.frames = 0
+        self._ahead: deque[msgs.Image] = deque()  # frames handed to the tracker process, not yet received
         self.pub = self.create_publisher("ground/patch")
-        self.create_subscription("camera/image_raw", self.on_image)
+        self.use_process = bool(self.param("tracker_process"))
+        lookahead = self.on_next_image if self.use_process else None
+        self.create_subscription("camera/image_raw", self.on_image, lookahead=lookahead)
+
+    def on_stop(self) -> None:
+        if isinstance(self.tracker, TrackerProcess):
+            self.tracker.close()
 
     def _first_homography(self) -> np.ndarray:
         h = self.param("image_to_ground")
@@ -119,30 +131,67 @@ class Stabilizer(Node):
         return drive_format.load(self.param("drive")).image_to_ground
 
     def _setup(self, shape: tuple[int, int]) -> None:
-        self.tracker = Tracker(self.H0, shape, self.config)
+        make = TrackerProcess if self.use_process else Tracker
+        self.tracker = make(self.H0, shape, self.config)
         try:
             self.sampler = GroundSampler(self.region, shape, self.H0)
         except GeometryError as exc:
             self.broken = str(exc)
             self.log.error("observation region unusable, every ground patch is invalid: %s", exc)
 
+    def on_next_image(self, msg: msgs.Image) -> None:
+        """Lookahead: hand the frame after the one being delivered to the tracker process."""
+        if self._submit(msg):
+            self._ahead.append(msg)
+
     def on_image(self, msg: msgs.Image) -> None:
-        img = msg.image
-        if self.tracker is None and msg.valid:
-            self._setup(img.shape[:2])
-        if self.tracker is None:
-            return self._publish_invalid(msg, self.H0, msgs.StabQuality(state=msgs.StabState.LOST))
-        if not msg.valid:
-            r = self.tracker.skip("invalid camera frame")
+        if self._ahead:
+            if self._ahead.popleft() is not msg:
+                raise RuntimeError(f"frame seq {msg.seq} is not the frame the tracker process was given ahead")
+            r = self.tracker.result()
+        elif self.use_process:
+            r = self.tracker.result() if self._submit(msg) else None
         else:
-            gray = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY) if img.ndim == 3 else img
-            r = self.tracker.update(gray, dropped=msg.dropped)
+            r = self._track(msg)
+        self._publish(msg, r)
+
+    def _grey(self, msg: msgs.Image) -> np.ndarray | None:
+        """The frame to track (None: an invalid frame); the tracker is made on the first valid one."""
+        if not msg.valid:
+            return None
+        if self.tracker is None:
+            self._setup(msg.image.shape[:2])
+        img = msg.image
+        return cv2.cvtColor(img, cv2.COLOR_BGR2GRAY) if img.ndim == 3 else img
+
+    def _submit(self, msg: msgs.Image) -> bool:
+        """Queue the frame in the tracker process; False before the first valid frame (nothing to track)."""
+        gray = self._grey(msg)
+        if self.tracker is None:
+            return False
+        self.tracker.submit(gray, dropped=msg.dropped, reason="invalid camera frame")
+        return True
+
+    def _track(self, msg: msgs.Image) -> StabResult | None:
+        """Track the frame here; None before the first valid frame."""
+        gray = self._grey(msg)
+        if self.tracker is None:
+            return None
+        if gray is None:
+            return self.tracker.skip("invalid camera frame")
+        return self.tracker.update(gray, dropped=msg.dropped)
+
+    def _publish(self, msg: msgs.Image, r: StabResult | None) -> None:
+        self.frames += 1
+        if r is None:
+            return self._publish_invalid(msg, self.H0, msgs.StabQuality(state=msgs.StabState.LOST))
         if not r.valid or self.sampler is None:
-            if r.reason and self.tracker.frames % 30 == 1:
+            if r.reason and self.frames % 30 == 1:
                 self.log.debug("t=%.3f invalid: %s", msg.stamp, r.reason)
             return self._publish_invalid(msg, r.H, r.quality)
-        self.pub.publish(self.sampler.patch(img, r.H, stamp=msg.stamp, seq=msg.seq, quality=r.quality))
-        self.tracker.maintain()  # after the patch's chain to the CAN alert: the next frame needs it, not this one
+        self.pub.publish(self.sampler.patch(msg.image, r.H, stamp=msg.stamp, seq=msg.seq, quality=r.quality))
+        if isinstance(self.tracker, Tracker):
+            self.tracker.maintain()  # after the patch's chain to the CAN alert: the next frame needs it, not this one
 
     def _publish_invalid(self, msg: msgs.Image, H: np.ndarray, quality: msgs.StabQuality) -> None:
         shape = self.sampler.grid.shape if self.sampler is not None else (0, 0)

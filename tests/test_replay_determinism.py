@@ -17,7 +17,8 @@ import cantools
 import numpy as np
 
 from vehicle_nlos.can.codec import DBC_PATH, Codec, next_counter
-from vehicle_nlos.replay import replay
+from vehicle_nlos.replay import LAUNCH_FILE, project_share, replay
+from vehicle_nlos.runtime import load_launch
 
 DRIVE = Path(__file__).resolve().parents[1] / "sim_data" / "moving_approach" / "drive.yaml"
 DURATION_S = 3.5  # ~105 frames: past the detector's 1 s warm-up, short enough for CI
@@ -54,3 +55,15 @@ def test_two_replays_give_byte_identical_can_logs(tmp_path: Path) -> None:
         counters = [codec.decode(m.arbitration_id, m.data).counter for m in msgs]
         assert all(b == next_counter(a) for a, b in zip(counters, counters[1:])), f"{name} counters skip"
         assert len(msgs) >= int(DURATION_S / cycle) - 1
+
+
+def test_tracking_in_a_child_process_changes_no_byte(tmp_path: Path) -> None:
+    """launch/replay.launch.yaml tracks the next frame in a child process (stabilizer.tracker_process);
+    the CAN log is the one of tracking in the replay's own process."""
+    child = replay(DRIVE, can_log=tmp_path / "child.log", duration=DURATION_S)
+    inline = replay(DRIVE, can_log=tmp_path / "inline.log", duration=DURATION_S,
+                    params=["stabilizer.tracker_process:=false"])
+    assert child.frames == inline.frames == int(DURATION_S * 30)
+    specs = load_launch(project_share() / LAUNCH_FILE, {"drive": str(DRIVE)})
+    assert next(s for s in specs if s.name == "stabilizer").params["tracker_process"] is True
+    assert (tmp_path / "child.log").read_bytes() == (tmp_path / "inline.log").read_bytes()

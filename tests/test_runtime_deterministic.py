@@ -113,6 +113,41 @@ def test_topic_goes_dead_when_the_stream_stops():
     assert seen[8].valid and not seen[-1].valid  # statuses during the gap say the input is gone
 
 
+
+class LookingAhead(Node):
+    """Subscribes camera frames with a lookahead; records what it was shown and when."""
+
+    def on_start(self) -> None:
+        self.events: list[tuple[str, int]] = []
+        self.create_subscription("camera/image_raw", lambda m: self.events.append(("got", m.seq)),
+                                 lookahead=lambda m: self.events.append(("ahead", m.seq)))
+
+
+def test_lookahead_sees_each_frame_before_the_previous_one_is_delivered():
+    ex, log = _graph(frames=6)
+    node = ex.add_node(LookingAhead("ahead"))
+    ex.run()
+    assert node.events == [("ahead", 0), ("ahead", 1), ("got", 0), ("ahead", 2), ("got", 1), ("ahead", 3),
+                           ("got", 2), ("ahead", 4), ("got", 3), ("ahead", 5), ("got", 4), ("got", 5)]
+
+
+def test_lookahead_changes_no_delivery_order_clock_or_timer():
+    plain, plain_log = _graph(frames=31)
+    plain.run()
+    ex, log = _graph(frames=31)
+    ex.add_node(LookingAhead("ahead"))
+    ex.run()
+    assert [(t, now, m.seq) for t, now, m in log] == [(t, now, m.seq) for t, now, m in plain_log]
+    assert _digest(log) == _digest(plain_log)
+
+
+def test_run_with_max_polls_delivers_the_frame_held_for_the_lookahead():
+    ex, log = _graph(frames=20)
+    node = ex.add_node(LookingAhead("ahead"))
+    assert ex.run(max_polls=5) == 5
+    assert [s for kind, s in node.events if kind == "got"] == [0, 1, 2, 3, 4]
+    assert [m.seq for t, _, m in log if t == "/ground/residual"] == [0, 1, 2, 3, 4]
+
 class WrongType(Node):
     def on_start(self) -> None:
         self.pub = self.create_publisher("ground/residual")

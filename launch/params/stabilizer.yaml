@@ -11,6 +11,10 @@ stabilizer:
     # observation region (geometry.Region): quarter annulus around the corner
     rho_min: 0.3
     rho_max: 3.0
+    # track in a child process (vehicle_nlos/stabilize_process.py): launch/replay.launch.yaml sets it, so
+    # the deterministic executor's lookahead tracks frame k+1 there while frame k goes through the graph;
+    # live it would only add a round trip per frame
+    tracker_process: false
 
     # --- tracking ---
     scale: 1.0              # full resolution: 0.5 drifts more on most moving sim drives (bench/stabilize.py)

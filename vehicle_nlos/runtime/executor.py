@@ -9,6 +9,10 @@ most one frame; its stamp advances the clock (drive time), timers due up to
 that stamp fire first (each at its own due time), then every message is
 delivered to every subscriber, breadth-first in a fixed order, until the graph
 is quiescent, before the next poll. Same input, same outputs, byte for byte.
+A subscription with a ``lookahead`` sees a source's frame as soon as it is
+polled; that frame is then delivered at the source's next poll, after the
+lookahead has seen the following one (the deliveries and their order do not
+change: the stabiliser tracks frame k+1 in a child process meanwhile).
 An exception in a callback propagates (with a note naming the node) unless the
 node has ``respawn=True``: then it is logged, the node is re-created and
 started at once (``respawn_delay`` is a live setting), and the run goes on.
@@ -309,6 +313,7 @@ class DeterministicExecutor(Executor):
         self._unanchored: list[Timer] = []
         self._polling: Node | None = None
         self._polled: list[tuple[_Entry, Message]] = []
+        self._held: dict[int, list[tuple[_Entry, Message]]] = {}  # a source's frame shown to lookaheads, undelivered
         self._draining = False
         self._next_source = 0
         self._stopped = False
@@ -340,16 +345,26 @@ class DeterministicExecutor(Executor):
             self._polling = None
         if more is False and slot.node is node:
             slot.source_active = False
-        for entry, msg in self._polled:
+        batch = self._polled
+        held = self._held.pop(id(slot), [])
+        if more is not False and self._look_ahead(batch):
+            self._held[id(slot)], batch = batch, []
+        for entry, msg in held + batch:
             self._inject(entry, msg)
         return True
 
     def run(self, max_polls: int | None = None) -> int:
-        """Start, poll the sources until they end (or ``max_polls``), stop. Returns the polls made."""
+        """Start, poll the sources until they end (or ``max_polls``), stop. Returns the polls made.
+
+        Every frame polled is delivered, also one held back for a lookahead when ``max_polls`` ends the run.
+        """
         polls = 0
         try:
             while (max_polls is None or polls < max_polls) and self.step():
                 polls += 1
+            while self._held:
+                for entry, msg in self._held.pop(next(iter(self._held))):
+                    self._inject(entry, msg)
         finally:
             self.stop()
         return polls
@@ -422,6 +437,21 @@ class DeterministicExecutor(Executor):
                 timer.due = due + timer.period_s
                 heapq.heappush(self._timers, (timer.due, timer.seq, timer))
         self._clock = max(self._clock, stamp)
+
+    def _look_ahead(self, batch: list[tuple[_Entry, Message]]) -> bool:
+        """Show a source's just-polled frame to the subscriptions that look ahead; False if none does.
+
+        Then `step` holds the frame back until the source's next poll (the previous frame is
+        delivered first): the same deliveries in the same order as without lookahead, with the
+        next frame known one step early.
+        """
+        looked = False
+        for entry, msg in batch:
+            for sub in entry.subs:
+                if sub.active and sub.lookahead is not None:
+                    self._invoke(self._slot_of[sub.node], sub.lookahead, msg)
+                    looked = True
+        return looked
 
     def _drain(self) -> None:
         if self._draining:

@@ -55,17 +55,24 @@ class Publisher:
 
 
 class Subscription:
-    """A callback on one resolved topic. ``depth`` is its keep-last queue in the threaded executor."""
+    """A callback on one resolved topic. ``depth`` is its keep-last queue in the threaded executor.
 
-    __slots__ = ("node", "topic", "resolved", "callback", "depth", "queue", "active")
+    ``lookahead``, if set, is called with each source frame that the deterministic executor has
+    polled but not yet delivered, in order, before the previous frame is delivered: a node can
+    start slow work on frame k+1 elsewhere (a child process) while the graph runs on frame k.
+    ``callback`` still gets every message, in order; the threaded executor never calls ``lookahead``.
+    """
+
+    __slots__ = ("node", "topic", "resolved", "callback", "depth", "lookahead", "queue", "active")
 
     def __init__(self, node: Node, topic: topic_table.Topic | None, resolved: str, callback: Callback,
-                 depth: int | None) -> None:
+                 depth: int | None, lookahead: Callback | None = None) -> None:
         self.node = node
         self.topic = topic
         self.resolved = resolved
         self.callback = callback
         self.depth = depth
+        self.lookahead = lookahead
         self.queue: Any = None  # owned by the executor
         self.active = True
 
@@ -164,11 +171,15 @@ class Node:
         self._publishers.append(pub)
         return pub
 
-    def create_subscription(self, topic: str, callback: Callback) -> Subscription:
-        """Call ``callback(msg)`` for each message on ``topic`` (keep-last depth from the table's QoS)."""
+    def create_subscription(self, topic: str, callback: Callback, *,
+                            lookahead: Callback | None = None) -> Subscription:
+        """Call ``callback(msg)`` for each message on ``topic`` (keep-last depth from the table's QoS).
+
+        ``lookahead(msg)``: see `Subscription` (a source frame one step early, deterministic executor only).
+        """
         host = self._require_host()
         entry = topic_table.lookup(topic)
-        sub = Subscription(self, entry, self.resolve_topic(topic), callback, entry.qos.depth)
+        sub = Subscription(self, entry, self.resolve_topic(topic), callback, entry.qos.depth, lookahead)
         host._add_subscription(sub)
         self._subscriptions.append(sub)
         return sub
