@@ -8,7 +8,9 @@ One run, on the same drive per image size (960x540 and 1280x720 by default):
    (launch/replay.launch.yaml on the DeterministicExecutor), the ratio to (1),
    the per-node processing time in ms/frame (the executor's monitor;
    camera_ingest's is the decode its read-ahead thread did not hide, the
-   remainder is the executor's own) and the peak RSS of the replay;
+   remainder is the executor's own; the stabiliser's is what it did not
+   hand to its tracker process) and the peak RSS of the replay (the
+   tracker process's peak added);
 3. frame-to-CAN latency on the ThreadedExecutor: the replay graph with
    camera_ingest replaced by a bench source that decodes the same video (in a
    read-ahead thread, as a camera driver grabs in its own) and publishes one
@@ -24,7 +26,8 @@ One run, on the same drive per image size (960x540 and 1280x720 by default):
    the run, i.e. without the host decoding beside the graph, as with DepthAI);
 4. memory flatness: the bench drive looped (its video is a ping-pong of the
    rendered frames, so the loop is seamless) through the deterministic
-   executor for 10 minutes of drive time, faster than real time; RSS is
+   executor for 10 minutes of drive time, faster than real time; the RSS of
+   the process and its children (the stabiliser's tracker process) is
    sampled at every drive-minute and minute 10 is compared with minute 1.
 
 Drives: the scenario sim_data/scenarios/moving_approach.yaml is rendered
@@ -63,6 +66,7 @@ import logging
 import os
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -99,6 +103,23 @@ def _status_kb(key: str) -> int:
         if line.startswith(key + ":"):
             return int(line.split()[1])
     raise RuntimeError(f"{key} not in /proc/self/status")
+
+
+def _children_rss_kb() -> int:
+    """VmRSS (kB) of this process's live child processes (the stabiliser's tracker process)."""
+    total = 0
+    for task in Path("/proc/self/task").iterdir():
+        for pid in (task / "children").read_text().split():
+            for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+                if line.startswith("VmRSS:"):
+                    total += int(line.split()[1])
+    return total
+
+
+def _children_cpu_s() -> float:
+    """CPU seconds of this process's finished, reaped child processes."""
+    t = os.times()
+    return t.children_user + t.children_system
 
 
 def reset_peak_rss() -> bool:
@@ -183,11 +204,11 @@ def decode_only(drive_yaml: Path) -> tuple[float, float, int]:
 @dataclasses.dataclass
 class ReplayFigures:
     fps: float
-    cpu_fps: float  # frames per CPU second of the whole replay() call (graph set-up included)
+    cpu_fps: float  # frames per CPU second of the whole replay() call (graph set-up included), child processes too
     frames: int
     wall_s: float
     node_ms: dict[str, float]  # node -> ms per frame
-    peak_rss_mb: float
+    peak_rss_mb: float  # this process's peak plus the largest child process's (the tracker process)
     base_rss_mb: float
     alerts: list[str]
 
@@ -210,10 +231,23 @@ def full_replay(drive_yaml: Path, launch_file: Path | None) -> ReplayFigures:
 
     peak_ok = reset_peak_rss()
     base = _status_kb("VmRSS")
-    c0 = time.process_time()
-    r = replay(drive_yaml, launch_file=launch_file)
-    cpu_s = time.process_time() - c0
-    peak = _status_kb("VmHWM") if peak_ok else float("nan")
+    child_peak = [0]
+    done = threading.Event()
+
+    def watch_children() -> None:  # the tracker process's peak RSS, sampled (it ends with the replay)
+        while not done.wait(0.05):
+            child_peak[0] = max(child_peak[0], _children_rss_kb())
+
+    watcher = threading.Thread(target=watch_children, daemon=True)
+    watcher.start()
+    c0 = time.process_time() + _children_cpu_s()
+    try:
+        r = replay(drive_yaml, launch_file=launch_file)
+    finally:
+        done.set()
+        watcher.join()
+    cpu_s = time.process_time() + _children_cpu_s() - c0
+    peak = _status_kb("VmHWM") + child_peak[0] if peak_ok else float("nan")
     alerts = [f"{a.level.name}@{a.t:.1f}s" for a in r.alerts]
     return ReplayFigures(r.fps, r.frames / cpu_s, r.frames, r.wall_s, node_ms_per_frame(r.report, r.frames),
                          peak / 1024, base / 1024, alerts)
@@ -451,7 +485,7 @@ def print_latency(lat: LatencyFigures, seconds: float, label: str) -> None:
 
 class LoopedDrive(SourceNode):
     """Bench source: a drive's video looped for ``minutes`` of drive time (frame k at k/fps), with
-    the process RSS sampled at every drive-minute."""
+    the RSS of the process and its children (the tracker process) sampled at every drive-minute."""
 
     PARAMS = {
         "drive": Param("", "drive.yaml whose video is looped"),
@@ -481,7 +515,7 @@ class LoopedDrive(SourceNode):
                                image=frame.image if frame.valid else NO_IMAGE, encoding="mono8"))
         self.k += 1
         if self.k % int(60 * self.drive.fps) == 0:
-            self.rss_mb.append((self.k / self.drive.fps / 60, _status_kb("VmRSS") / 1024,
+            self.rss_mb.append((self.k / self.drive.fps / 60, (_status_kb("VmRSS") + _children_rss_kb()) / 1024,
                                 time.perf_counter() - self.wall0))
             print("  drive minute {:.0f}: RSS {:.0f} MB ({:.0f} s wall)".format(*self.rss_mb[-1]), flush=True)
         return True
@@ -590,7 +624,8 @@ def main() -> int:
         rest = total_ms - sum(rep.node_ms.values())
         print(f"    {'(executor, observers)':<24} {rest:7.2f}   {rest / total_ms:5.1%}")
         print(f"    {'total':<24} {total_ms:7.2f}")
-        print(f"  peak RSS during the replay: {rep.peak_rss_mb:.0f} MB (process before it: {rep.base_rss_mb:.0f} MB)")
+        print(f"  peak RSS during the replay: {rep.peak_rss_mb:.0f} MB, tracker process included "
+              f"(process before it: {rep.base_rss_mb:.0f} MB)")
         verdicts.append((f"{w}x{h}: full replay >= {TARGET_RATIO} x decode-only ({row.ratio:.2f})",
                          row.ratio >= TARGET_RATIO))
         if (w, h) == (960, 540):

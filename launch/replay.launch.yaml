@@ -23,7 +23,8 @@ launch:
     param:
     - {from: "$(var params)/stabilizer.yaml"}
     - {name: drive, value: "$(var drive)"}
-    # replay: track frame k+1 in a child process while frame k goes through the graph (same outputs)
+    # replay: track frame k+1 (and map its ground pixels) in a child process while frame k goes
+    # through the graph; the outputs are the same bytes
     - {name: tracker_process, value: true}
 - node:
     pkg: vehicle_nlos

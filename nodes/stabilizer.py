@@ -7,6 +7,8 @@ this shell maps parameters and messages. The first frame's homography is the
 ``image_to_ground`` parameter (9 floats) or, when that is empty, the ``drive``'s
 ``corner.image_to_ground``. An invalid image, a lost track or a region the camera
 cannot see give an invalid patch (quality state LOST): never a silent "all clear".
+With ``tracker_process`` the tracker and the sampler's maps run in a child process
+(`vehicle_nlos.stabilize_process`), fed one frame ahead by the executor's lookahead.
 """
 
 from __future__ import annotations
@@ -95,8 +97,9 @@ class Stabilizer(Node):
                                  type=list),
         "rho_min": Param(_R.rho_min, "observation region: inner radius (m) around the corner", min=0.0),
         "rho_max": Param(_R.rho_max, "observation region: outer radius (m)", min=0.01),
-        "tracker_process": Param(False, "track in a child process; on the deterministic executor (replay) it "
-                                        "tracks the next frame while this one is sampled and inferred"),
+        "tracker_process": Param(False, "track (and map each new homography's ground pixels) in a child "
+                                        "process; on the deterministic executor (replay) it works on the next "
+                                        "frame while this one goes through the graph"),
         **{name: _param(name) for name in _TRACKING},
     }
 
@@ -110,13 +113,13 @@ class Stabilizer(Node):
         self.frames = 0
         self._ahead: deque[msgs.Image] = deque()  # frames handed to the tracker process, not yet received
         self.pub = self.create_publisher("ground/patch")
-        self.use_process = bool(self.param("tracker_process"))
-        lookahead = self.on_next_image if self.use_process else None
+        self.process = TrackerProcess() if self.param("tracker_process") else None  # starts now, set up later
+        lookahead = self.on_next_image if self.process is not None else None
         self.create_subscription("camera/image_raw", self.on_image, lookahead=lookahead)
 
     def on_stop(self) -> None:
-        if isinstance(self.tracker, TrackerProcess):
-            self.tracker.close()
+        if self.process is not None:
+            self.process.close()
 
     def _first_homography(self) -> np.ndarray:
         h = self.param("image_to_ground")
@@ -131,13 +134,16 @@ class Stabilizer(Node):
         return drive_format.load(self.param("drive")).image_to_ground
 
     def _setup(self, shape: tuple[int, int]) -> None:
-        make = TrackerProcess if self.use_process else Tracker
-        self.tracker = make(self.H0, shape, self.config)
+        if self.process is None:
+            self.tracker = Tracker(self.H0, shape, self.config)
         try:
             self.sampler = GroundSampler(self.region, shape, self.H0)
         except GeometryError as exc:
             self.broken = str(exc)
             self.log.error("observation region unusable, every ground patch is invalid: %s", exc)
+        if self.process is not None:
+            self.process.setup(self.H0, shape, self.config, self.sampler)
+            self.tracker = self.process
 
     def on_next_image(self, msg: msgs.Image) -> None:
         """Lookahead: hand the frame after the one being delivered to the tracker process."""
@@ -148,12 +154,19 @@ class Stabilizer(Node):
         if self._ahead:
             if self._ahead.popleft() is not msg:
                 raise RuntimeError(f"frame seq {msg.seq} is not the frame the tracker process was given ahead")
-            r = self.tracker.result()
-        elif self.use_process:
-            r = self.tracker.result() if self._submit(msg) else None
+            r = self._result()
+        elif self.process is not None:
+            r = self._result() if self._submit(msg) else None
         else:
             r = self._track(msg)
         self._publish(msg, r)
+
+    def _result(self) -> StabResult:
+        """The tracker process's next result; its ground maps go to the sampler."""
+        r, maps = self.process.result()
+        if maps is not None:
+            self.sampler.adopt(maps)
+        return r
 
     def _grey(self, msg: msgs.Image) -> np.ndarray | None:
         """The frame to track (None: an invalid frame); the tracker is made on the first valid one."""

@@ -215,6 +215,23 @@ def test_sampler_is_bit_identical_to_the_plain_formula(colour):
                                   sampler.grid.cell_index(ref_psi, ref_rho, inside=True))
 
 
+def test_adopted_maps_sample_as_a_sampler_left_to_itself():
+    """Maps made by another sampler alike (the stabiliser's tracker process) give the same samples,
+    and maps of the homography already cached are ignored: a still camera goes on to its sparse path."""
+    region = g.Region(0.3, 3.0)
+    img = np.random.default_rng(4).integers(0, 256, SHAPE, dtype=np.uint8)
+    H0, H1 = camera_H(), camera_H(cam=(2.45, -6.9), yaw_deg=-13.5)
+    alone, fed, maker = (g.GroundSampler(region, SHAPE, H0) for _ in range(3))
+    for H in (H0, H0, H0, H1, H1, H0):
+        fed.adopt(maker.compute_maps(H))
+        for a, b in zip(fed.sample(img, H), alone.sample(img, H)):
+            assert np.array_equal(a, b)
+        assert (fed._maps.uses, fed._maps.scatter is None) == (alone._maps.uses, alone._maps.scatter is None)
+    assert alone._maps.uses == 1 and fed._maps.scatter is None  # H0 again after H1: new maps
+    with pytest.raises(g.GeometryError, match="cells"):
+        g.GroundSampler(region, SHAPE, H0, psi_bins=90).adopt(maker.compute_maps(H0))
+
+
 @pytest.mark.parametrize("n_bins", [90, 360, 1440])
 def test_binned_angle_bins_as_arctan2_does(n_bins):
     """cv2.phase stays within PHASE_ERROR of the angle (the bound binned_angle relies on, checked on

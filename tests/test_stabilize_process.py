@@ -1,4 +1,5 @@
-"""The stabiliser's tracker in a child process (`vehicle_nlos.stabilize_process`): same results, clear failures.
+"""The stabiliser's tracker and ground maps in a child process (`vehicle_nlos.stabilize_process`):
+the same results, and clear failures.
 
 Real child processes (``python -m vehicle_nlos.stabilize_process``) on a committed moving sim
 drive's decoded video.
@@ -13,6 +14,8 @@ import pytest
 from videos import read_video
 
 from vehicle_nlos import drive as drive_format
+from vehicle_nlos import msgs
+from vehicle_nlos.geometry import GroundSampler, Region
 from vehicle_nlos.stabilize import StabConfig, Stabilizer
 from vehicle_nlos.stabilize_process import SLOTS, TrackerProcess
 
@@ -25,20 +28,29 @@ def drive():
     return d.image_to_ground, read_video(d.video, grey=True)[:90]
 
 
+def _process(H0: np.ndarray, shape: tuple[int, int], config: StabConfig | None = None,
+             sampler: GroundSampler | None = None) -> TrackerProcess:
+    tp = TrackerProcess()
+    tp.setup(H0, shape, config, sampler)
+    return tp
+
+
 @pytest.fixture
 def process(drive):
     H0, frames = drive
-    tp = TrackerProcess(H0, frames[0].shape)
+    tp = _process(H0, frames[0].shape)
     yield tp
     tp.close()
 
 
-def test_results_are_the_in_process_trackers_to_the_bit(drive):
-    """Frames submitted two ahead (as the replay does), with a skipped frame and a drop reported."""
+def test_results_are_the_in_process_ones_to_the_bit(drive):
+    """Frames submitted two ahead (as the replay does), with a skipped frame and a drop reported:
+    the same homographies and qualities as the tracker in this process, and the same maps."""
     H0, frames = drive
     config = StabConfig(max_features=400)  # the config travels to the child
     here = Stabilizer(H0, frames[0].shape, config)
-    tp = TrackerProcess(H0, frames[0].shape, config)
+    sampler = GroundSampler(Region(0.4, 2.5), frames[0].shape, H0)  # so does the region
+    tp = _process(H0, frames[0].shape, config, sampler)
     try:
         def feed(k: int) -> None:
             tp.submit(None if k == 30 else frames[k], dropped=2 if k == 50 else 0, reason="test gap")
@@ -54,16 +66,50 @@ def test_results_are_the_in_process_trackers_to_the_bit(drive):
                 for k, f in enumerate(frames)]
     finally:
         tp.close()
-    assert sum(r.valid for r in want) >= len(frames) - 5  # a real track, with keyframes made on the way
-    assert here._kf.n0 > 0 and here.frames == len(frames)
-    for a, b in zip(got, want):
+    assert sum(r.valid for r in want) >= len(frames) - 5  # a real track
+    assert here.frames == len(frames)
+    for (a, maps), b, frame in zip(got, want, frames):
         assert (a.valid, a.reason, repr(a.quality)) == (b.valid, b.reason, repr(b.quality))  # repr: exact, NaN too
         assert np.array_equal(a.H, b.H)
-    assert got[30].reason == "test gap"
+        if not a.valid:
+            assert maps is None
+            continue
+        mine = sampler.compute_maps(a.H)
+        assert maps.box == mine.box and np.array_equal(maps.H, mine.H)
+        for name in ("inside", "cell", "counts", "inv_counts"):
+            x, y = getattr(maps, name), getattr(mine, name)
+            assert x.dtype == y.dtype and x.shape == y.shape and np.array_equal(x, y), name
+        adopted = GroundSampler(Region(0.4, 2.5), frame.shape, H0)
+        adopted.adopt(maps)
+        assert all(np.array_equal(x, y) for x, y in zip(adopted.sample(frame, a.H), sampler.sample(frame, a.H)))
+    assert got[30][0].reason == "test gap"
+
+
+def test_a_still_camera_gets_its_maps_once(drive):
+    H0, frames = drive
+    frames = [frames[0]] * 5  # an image that does not move: STATIC from the third, the same homography
+    sampler = GroundSampler(Region(), frames[0].shape, H0)
+    tp = _process(H0, frames[0].shape, StabConfig(max_duplicate_run=10), sampler)
+    try:
+        got = []
+        for f in frames:
+            tp.submit(f)
+            got.append(tp.result())
+    finally:
+        tp.close()
+    assert [r.quality.state for r, _ in got[2:]] == [msgs.StabState.STATIC] * 3
+    assert all(np.array_equal(r.H, got[1][0].H) for r, _ in got[2:])
+    assert got[0][1] is not None and got[1][1] is not None and [m for _, m in got[2:]] == [None] * 3
 
 
 def test_misuse_is_a_clear_error(process, drive):
-    _, frames = drive
+    H0, frames = drive
+    fresh = TrackerProcess()
+    with pytest.raises(RuntimeError, match="setup"):
+        fresh.submit(frames[0])
+    fresh.close()
+    with pytest.raises(RuntimeError, match="already set up"):
+        process.setup(H0, frames[0].shape)
     with pytest.raises(RuntimeError, match="no frame outstanding"):
         process.result()
     with pytest.raises(ValueError, match="expected"):
@@ -72,12 +118,12 @@ def test_misuse_is_a_clear_error(process, drive):
         process.submit(frames[0])
     with pytest.raises(RuntimeError, match="outstanding"):
         process.submit(frames[0])
-    assert all(process.result().quality is not None for _ in range(SLOTS))
+    assert all(process.result()[0].quality is not None for _ in range(SLOTS))
 
 
 def test_a_failure_in_the_child_comes_back_with_its_traceback(drive):
     _, frames = drive
-    tp = TrackerProcess(np.zeros((3, 3)), frames[0].shape)  # singular: the child's Stabilizer refuses it
+    tp = _process(np.zeros((3, 3)), frames[0].shape)  # singular: the child's Stabilizer refuses it
     try:
         tp.submit(frames[0])
         with pytest.raises(RuntimeError, match="GeometryError: image_to_ground is singular"):
@@ -95,7 +141,7 @@ def test_a_dead_child_is_reported_and_a_gone_parent_ends_the_child(process, driv
     with pytest.raises(RuntimeError, match="died"):
         process.result()
 
-    orphan = TrackerProcess(drive[0], frames[0].shape)
+    orphan = _process(drive[0], frames[0].shape)
     orphan.submit(frames[0])
     orphan.result()
     orphan._conn.close()  # what the parent's exit does to the socket

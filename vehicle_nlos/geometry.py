@@ -55,7 +55,7 @@ weightings give the same result.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
@@ -278,8 +278,12 @@ def footprint_area(H: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
 
 
 @dataclass(slots=True)
-class _Maps:
-    """Where each region pixel of one homography goes: pixels of the bounding box crop -> cells."""
+class PixelMaps:
+    """Where each region pixel of one homography goes: pixels of the bounding box crop -> cells.
+
+    `GroundSampler.compute_maps` makes them; `GroundSampler.adopt` takes ones made elsewhere
+    (the stabiliser's tracker process).
+    """
 
     H: np.ndarray
     box: tuple[int, int, int, int]  # v0, v1, u0, u1 (crop rows, columns)
@@ -329,7 +333,7 @@ class GroundSampler:
     min_psi_bins: int = 360
     min_visible: float = 0.5
     grid: PolarGrid = field(init=False)
-    _maps: _Maps | None = field(init=False, default=None, repr=False)
+    _maps: PixelMaps | None = field(init=False, default=None, repr=False)
     _outline: np.ndarray = field(init=False, repr=False)
     _u: np.ndarray = field(init=False, repr=False)  # float32 column coordinates 0..w-1
     _v: np.ndarray = field(init=False, repr=False)  # float32 row coordinates 0..h-1, as a column
@@ -430,14 +434,16 @@ class GroundSampler:
             self._inv_table = (1.0 / np.maximum(k, 1)).astype(np.float32) * (k > 0)
         return self._inv_table[counts]
 
-    def _compute_maps(self, H: np.ndarray) -> _Maps:
+    def compute_maps(self, H: np.ndarray) -> PixelMaps:
+        """The pixel-to-cell maps of homography ``H`` (what a new ``H`` costs `sample`), not cached."""
+        H = as_homography(H)
         box, inside, X, Yneg, r2 = self._region_pixels(H)
         cell = self.grid.cell_index(binned_angle(X, Yneg, self.grid.n_psi), np.sqrt(r2, out=r2), inside=True)
         counts = np.bincount(cell, minlength=self.grid.n_psi * self.grid.n_rho)
-        return _Maps(H=H, box=box, inside=inside, cell=cell, counts=counts.astype(np.int32).reshape(self.grid.shape),
+        return PixelMaps(H=H, box=box, inside=inside, cell=cell, counts=counts.astype(np.int32).reshape(self.grid.shape),
                      inv_counts=self._inverse_counts(counts))
 
-    def _maps_for(self, H: np.ndarray) -> _Maps:
+    def _maps_for(self, H: np.ndarray) -> PixelMaps:
         H = np.asarray(H, dtype=np.float64)
         m = self._maps
         if m is not None and np.array_equal(m.H, H):
@@ -447,14 +453,26 @@ class GroundSampler:
                     (np.ones(m.cell.size, np.float32), (m.cell, np.flatnonzero(m.inside))),
                     shape=(m.counts.size, m.inside.size))
             return m
-        self._maps = m = self._compute_maps(as_homography(H))
+        self._maps = m = self.compute_maps(H)
         return m
+
+    def adopt(self, maps: PixelMaps) -> None:
+        """Use ``maps`` (from `compute_maps` of a sampler made alike) for the next sample of ``maps.H``.
+
+        They replace the cached maps, as a new ``H`` would (a sampler keeps one); maps of the
+        ``H`` already cached are ignored, so the samples are those of a sampler left to itself.
+        """
+        if maps.inv_counts.size != self.grid.n_psi * self.grid.n_rho:
+            raise GeometryError(f"maps of {maps.inv_counts.size} cells, this sampler's grid has "
+                                f"{self.grid.n_psi * self.grid.n_rho}")
+        if self._maps is None or not np.array_equal(self._maps.H, maps.H):
+            self._maps = replace(maps, uses=0, scatter=None)  # not yet used by this sampler
 
     def counts(self, H: np.ndarray) -> np.ndarray:
         """Image pixels per cell, ``(n_rho, n_psi)`` int32, for homography ``H``."""
         return self._maps_for_peek(H).counts
 
-    def _maps_for_peek(self, H: np.ndarray) -> _Maps:
+    def _maps_for_peek(self, H: np.ndarray) -> PixelMaps:
         m = self._maps
         if m is not None and np.array_equal(m.H, np.asarray(H, dtype=np.float64)):
             return m

@@ -1,21 +1,25 @@
-"""`TrackerProcess`: a `stabilize.Stabilizer` in a child process, fed frames in order, answering in order.
+"""`TrackerProcess`: the stabiliser's tracking, and the ground maps of what it finds, in a child process.
 
-Why: in replay the stabiliser's tracking is half of the CPU time per frame, and everything else
-waits for it. With the executor's lookahead (`Node.create_subscription(..., lookahead=)`), the
-stabiliser node hands frame k+1 to this process as soon as it is decoded, and samples frame k
-and runs the rest of the graph on it meanwhile: two cores instead of one. A thread cannot do
-this: the tracker is Python between its OpenCV calls, and the GIL serialised it with the rest
-of the graph (measured: no gain).
+Why: in replay the stabiliser's tracking (`stabilize.Stabilizer`) and the pixel-to-cell maps of
+each new homography (`geometry.GroundSampler.compute_maps`) are two thirds of the CPU time per
+frame, and everything else waits for them. With the executor's lookahead
+(`Node.create_subscription(..., lookahead=)`), the stabiliser node hands frame k+1 to this
+process as soon as it is decoded, and samples frame k with its maps and runs the rest of the
+graph on it meanwhile: two cores instead of one. A thread cannot do this: the tracker is Python
+between its OpenCV calls, and the GIL serialised it with the rest of the graph (measured: no gain).
 
-The results are the in-process tracker's, bit for bit (tested): the child runs the same
-`Stabilizer` on the same frames in the same order, and its `maintain` right after each
-`update`, which is what `update` would do first otherwise.
+The results are the in-process ones, bit for bit (tested): the child runs the same `Stabilizer`
+on the same frames in the same order, with its `maintain` right after each `update` (which is
+what `update` would do first otherwise), and the same `compute_maps` of a sampler made alike;
+a homography equal to the previous one sends no maps (the caller's sampler has them and goes on
+to its still-camera path, as in-process).
 
 The child is ``python -m vehicle_nlos.stabilize_process``, not a multiprocessing child: spawn
 would re-import the caller's main module (a script without a ``__main__`` guard would replay
 itself) and fork is unsafe in a process with threads (read-ahead, OpenCV's pool). Frames go
-through a ring of `SLOTS` grey images in an anonymous shared file (the child copies its frame
-out before answering, so a slot is free again once its result has been taken); commands and
+through a ring of `SLOTS` slots in an anonymous shared file, each a grey image and room for
+its maps (the child copies its frame out, the parent the maps, so a slot is free again once its
+result has been taken); commands and
 results through a socket pair. At most `SLOTS` frames may be outstanding. A failure in the
 child comes back as `RuntimeError` with its traceback, a dead child as `RuntimeError` with its
 exit code; when the parent goes, the child sees the socket close and exits.
@@ -31,49 +35,97 @@ import sys
 import tempfile
 import traceback
 from collections import deque
+from dataclasses import dataclass
 from multiprocessing.connection import Connection
 
 import numpy as np
 
+from vehicle_nlos.geometry import GroundSampler, PixelMaps
 from vehicle_nlos.stabilize import StabConfig, StabResult, Stabilizer
 
-SLOTS = 4
+SLOTS = 3  # frames in flight: the replay has two outstanding (the one delivered, the one looked ahead)
 _START_TIMEOUT_S = 60.0  # a new interpreter imports numpy and OpenCV first
+_ALIGN = 64
 
 
-def _shared_file(size: int) -> int:
-    """File descriptor of an anonymous file of ``size`` bytes that a child can map."""
+@dataclass(frozen=True)
+class _Layout:
+    """Byte layout of the shared ring: per slot a frame and the maps of its homography (crop-sized maxima)."""
+
+    shape: tuple[int, int]
+    grid: tuple[int, int]  # the sampler's grid shape ((0, 0): no sampler, no maps)
+
+    @property
+    def cells(self) -> int:
+        return self.grid[0] * self.grid[1]
+
+    @property
+    def parts(self) -> tuple[tuple[str, int, type], ...]:
+        """(name, elements, dtype) of each part of a slot."""
+        n = self.shape[0] * self.shape[1]
+        return (("frame", n, np.uint8), ("inside", n, np.bool_), ("cell", n, np.int32),
+                ("counts", self.cells, np.int32), ("inv_counts", self.cells, np.float32))
+
+    @property
+    def slot_bytes(self) -> int:
+        return sum(-(-k * np.dtype(t).itemsize // _ALIGN) * _ALIGN for _, k, t in self.parts)
+
+    def views(self, buf: memoryview | mmap.mmap) -> list[dict[str, np.ndarray]]:
+        """Per slot, the flat array of each part, over ``buf``."""
+        out = []
+        for slot in range(SLOTS):
+            offset, views = slot * self.slot_bytes, {}
+            for name, k, t in self.parts:
+                views[name] = np.ndarray((k,), t, buf, offset)
+                offset += -(-k * np.dtype(t).itemsize // _ALIGN) * _ALIGN
+            out.append(views)
+        return out
+
+
+def _shared_file() -> int:
+    """File descriptor of an empty anonymous file that a child can map once it has a size."""
     if hasattr(os, "memfd_create"):
-        fd = os.memfd_create("vehicle_nlos-frames", 0)  # inheritable once passed in pass_fds
-    else:
-        with tempfile.TemporaryFile() as f:
-            fd = os.dup(f.fileno())
-    os.ftruncate(fd, size)
-    return fd
+        return os.memfd_create("vehicle_nlos-frames", 0)
+    with tempfile.TemporaryFile() as f:
+        return os.dup(f.fileno())
 
 
 class TrackerProcess:
-    """``Stabilizer(H0, image_shape, config)`` in a child process: `submit` frames, take `result`s in order."""
+    """A `Stabilizer` and a `GroundSampler`'s pixel maps in a child process: `setup`, `submit`, `result`.
 
-    def __init__(self, H0: np.ndarray, image_shape: tuple[int, ...], config: StabConfig | None = None) -> None:
-        self.shape = (int(image_shape[0]), int(image_shape[1]))
-        size = SLOTS * self.shape[0] * self.shape[1]
-        fd = _shared_file(size)
+    The child starts at once (its imports overlap the caller's start-up) and waits for `setup`.
+    """
+
+    def __init__(self) -> None:
+        self._fd = _shared_file()
         parent, child = socket.socketpair()
         try:
-            self._map = mmap.mmap(fd, size)
-            self._proc = subprocess.Popen([sys.executable, "-m", __name__, str(child.fileno()), str(fd)],
-                                          pass_fds=(child.fileno(), fd), stdin=subprocess.DEVNULL)
+            self._proc = subprocess.Popen([sys.executable, "-m", __name__, str(child.fileno()), str(self._fd)],
+                                          pass_fds=(child.fileno(), self._fd), stdin=subprocess.DEVNULL)
         finally:
-            os.close(fd)
             child.close()
         self._conn = Connection(parent.detach())
-        self._ring = np.ndarray((SLOTS, *self.shape), np.uint8, self._map)
-        self._conn.send((np.asarray(H0, np.float64), self.shape, config))
+        self._map: mmap.mmap | None = None
+        self._slots: list[dict[str, np.ndarray]] = []
         self._outstanding: deque[int] = deque()
-        self._next = 0
         self._ready = False
+        self.layout: _Layout | None = None
         self.frames = 0  # frames submitted
+
+    def setup(self, H0: np.ndarray, image_shape: tuple[int, ...], config: StabConfig | None = None,
+              sampler: GroundSampler | None = None) -> None:
+        """Make the child's ``Stabilizer(H0, image_shape, config)`` and, given the caller's ``sampler``,
+        one made alike whose maps come back with each result."""
+        if self.layout is not None:
+            raise RuntimeError("tracker process: already set up")
+        grid = sampler.grid.shape if sampler is not None else (0, 0)
+        self.layout = layout = _Layout((int(image_shape[0]), int(image_shape[1])), grid)
+        region = sampler.region if sampler is not None else None
+        size = SLOTS * layout.slot_bytes
+        os.ftruncate(self._fd, size)
+        self._map = mmap.mmap(self._fd, size)
+        self._slots = layout.views(self._map)
+        self._conn.send((np.asarray(H0, np.float64), layout, config, region))
 
     @property
     def outstanding(self) -> int:
@@ -82,30 +134,43 @@ class TrackerProcess:
 
     def submit(self, gray: np.ndarray | None, *, dropped: int = 0, reason: str = "") -> None:
         """Queue ``update(gray, dropped)``, or ``skip(reason)`` when ``gray`` is None."""
+        if self.layout is None:
+            raise RuntimeError("tracker process: setup() first")
         if len(self._outstanding) >= SLOTS:
             raise RuntimeError(f"tracker process: {SLOTS} frames outstanding, take a result first")
-        slot = None
+        slot = self.frames % SLOTS
         if gray is not None:
-            if gray.shape != self.shape or gray.dtype != np.uint8:
-                raise ValueError(f"frame {gray.shape} {gray.dtype}: expected {self.shape} uint8 grey")
-            slot = self._next
-            self._next = (self._next + 1) % SLOTS
-            self._ring[slot] = gray
-        self._conn.send((slot, int(dropped), reason))
-        self._outstanding.append(self.frames)
+            if gray.shape != self.layout.shape or gray.dtype != np.uint8:
+                raise ValueError(f"frame {gray.shape} {gray.dtype}: expected {self.layout.shape} uint8 grey")
+            self._slots[slot]["frame"].reshape(self.layout.shape)[:] = gray
+        self._conn.send((slot, gray is not None, int(dropped), reason))
+        self._outstanding.append(slot)
         self.frames += 1
 
-    def result(self) -> StabResult:
-        """The oldest outstanding frame's result (waits for it)."""
+    def result(self) -> tuple[StabResult, PixelMaps | None]:
+        """The oldest outstanding frame's result and the sampler maps of its homography (waits for them).
+
+        The maps are None when the result is invalid, when there is no sampler, or when the
+        homography is that of the last maps sent (a still camera: the caller's sampler has them).
+        """
         if not self._outstanding:
             raise RuntimeError("tracker process: no frame outstanding")
         if not self._ready:
             self._take(_START_TIMEOUT_S)
             self._ready = True
+        slot = self._outstanding[0]
         try:
-            return self._take(None)
+            r, maps = self._take(None)
         finally:
             self._outstanding.popleft()
+        if maps is None:
+            return r, None
+        H, box, n = maps  # the arrays are in the slot: copied out, the slot is the next frame's
+        v = self._slots[slot]
+        crop = (box[1] - box[0], box[3] - box[2])
+        return r, PixelMaps(H=H, box=box, inside=v["inside"][:crop[0] * crop[1]].reshape(crop).copy(),
+                            cell=v["cell"][:n].astype(np.intp), counts=v["counts"].reshape(self.layout.grid).copy(),
+                            inv_counts=v["inv_counts"].copy())
 
     def _take(self, timeout_s: float | None) -> object:
         try:
@@ -132,41 +197,63 @@ class TrackerProcess:
         except subprocess.TimeoutExpired:
             self._proc.kill()
             self._proc.wait()
-        del self._ring
-        self._map.close()
+        os.close(self._fd)
+        self._slots = []
+        if self._map is not None:
+            self._map.close()
 
 
-def _serve(conn: Connection, ring: np.ndarray) -> None:
-    """The child: a `Stabilizer` answering ``(slot, dropped, reason)`` commands until ``None`` or EOF."""
-    H0, shape, config = conn.recv()
+class _Child:
+    """The child's side: the tracker, the sampler, and the ring they read and write."""
+
+    def __init__(self, conn: Connection, fd: int) -> None:
+        H0, self.layout, config, region = conn.recv()
+        self.ring = mmap.mmap(fd, SLOTS * self.layout.slot_bytes)
+        self.slots = self.layout.views(self.ring)
+        self.tracker = Stabilizer(H0, self.layout.shape, config)
+        self.sampler = GroundSampler(region, self.layout.shape, H0) if self.layout.cells else None
+        if self.sampler is not None and self.sampler.grid.shape != self.layout.grid:
+            raise RuntimeError(f"the child's grid is {self.sampler.grid.shape}, the parent's {self.layout.grid}")
+        self.last_H: np.ndarray | None = None
+
+    def answer(self, slot: int, has_frame: bool, dropped: int, reason: str) -> tuple:
+        if has_frame:
+            frame = self.slots[slot]["frame"].reshape(self.layout.shape).copy()  # the tracker may keep it
+            r = self.tracker.update(frame, dropped=dropped)
+        else:
+            r = self.tracker.skip(reason)
+        self.tracker.maintain()
+        if not r.valid or self.sampler is None or (self.last_H is not None and np.array_equal(r.H, self.last_H)):
+            return r, None
+        self.last_H = r.H
+        m = self.sampler.compute_maps(r.H)
+        v = self.slots[slot]
+        v["inside"][:m.inside.size] = m.inside.reshape(-1)
+        v["cell"][:m.cell.size] = m.cell
+        v["counts"][:] = m.counts.reshape(-1)
+        v["inv_counts"][:] = m.inv_counts
+        return r, (m.H, m.box, int(m.cell.size))
+
+
+def _serve(conn: Connection, fd: int) -> None:
+    """Answer ``(slot, has_frame, dropped, reason)`` commands in order until ``None`` or EOF."""
     try:
-        tracker = Stabilizer(H0, shape, config)
-        frames = ring.reshape(SLOTS, *shape)
+        child = _Child(conn, fd)
     except Exception:
         conn.send(("error", traceback.format_exc()))
         return
     conn.send(("ready", None))
     while (cmd := conn.recv()) is not None:
-        slot, dropped, reason = cmd
         try:
-            if slot is None:
-                r = tracker.skip(reason)
-            else:
-                r = tracker.update(frames[slot].copy(), dropped=dropped)  # the tracker may keep it (keyframe)
-            tracker.maintain()
-            conn.send(("ok", r))
+            conn.send(("ok", child.answer(*cmd)))
         except Exception:
             conn.send(("error", traceback.format_exc()))
 
 
 def main(argv: list[str]) -> int:
     """Child entry point: ``python -m vehicle_nlos.stabilize_process SOCKET_FD RING_FD``."""
-    conn = Connection(int(argv[0]))
-    fd = int(argv[1])
-    ring = mmap.mmap(fd, os.fstat(fd).st_size)
-    os.close(fd)
     try:
-        _serve(conn, np.frombuffer(ring, np.uint8))
+        _serve(Connection(int(argv[0])), int(argv[1]))
     except (EOFError, BrokenPipeError, KeyboardInterrupt):
         pass  # the parent went away
     return 0

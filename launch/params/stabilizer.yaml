@@ -11,8 +11,9 @@ stabilizer:
     # observation region (geometry.Region): quarter annulus around the corner
     rho_min: 0.3
     rho_max: 3.0
-    # track in a child process (vehicle_nlos/stabilize_process.py): launch/replay.launch.yaml sets it, so
-    # the deterministic executor's lookahead tracks frame k+1 there while frame k goes through the graph;
+    # track, and map the ground pixels of each new homography, in a child process
+    # (vehicle_nlos/stabilize_process.py): launch/replay.launch.yaml sets it, so the deterministic
+    # executor's lookahead tracks frame k+1 there while frame k goes through the graph (same outputs);
     # live it would only add a round trip per frame
     tracker_process: false
 
