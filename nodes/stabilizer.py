@@ -204,7 +204,7 @@ class Stabilizer(Node):
             return self._publish_invalid(msg, r.H, r.quality)
         self.pub.publish(self.sampler.patch(msg.image, r.H, stamp=msg.stamp, seq=msg.seq, quality=r.quality))
         if isinstance(self.tracker, Tracker):
-            self.tracker.maintain()  # after the patch's chain to the CAN alert: the next frame needs it, not this one
+            self.defer(self.tracker.maintain)  # after the patch's chain to the CAN alert: the next frame needs it
 
     def _publish_invalid(self, msg: msgs.Image, H: np.ndarray, quality: msgs.StabQuality) -> None:
         shape = self.sampler.grid.shape if self.sampler is not None else (0, 0)

@@ -148,6 +148,29 @@ def test_run_with_max_polls_delivers_the_frame_held_for_the_lookahead():
     assert [s for kind, s in node.events if kind == "got"] == [0, 1, 2, 3, 4]
     assert [m.seq for t, _, m in log if t == "/ground/residual"] == [0, 1, 2, 3, 4]
 
+
+class Deferring(Smoother):
+    """The Smoother, deferring a step after each publish; also one outside any callback, in on_start."""
+
+    def on_start(self) -> None:
+        super().on_start()
+        self.events: list[tuple[str, int]] = []
+        self.defer(lambda: self.events.append(("at start", -1)))
+
+    def on_image(self, msg: Image) -> None:
+        super().on_image(msg)
+        self.defer(lambda: self.events.append(("deferred", msg.seq)))
+
+
+def test_deferred_work_runs_once_the_graph_is_quiescent():
+    ex = DeterministicExecutor()
+    ex.add_node(FakeCamera("camera", params={"frames": 4}))
+    node = ex.add_node(Deferring("smoother"))
+    ex.add_node(Reporter("reporter", params={"period_s": 10.0}))
+    ex.subscribe("/ground/residual", lambda m: node.events.append(("residual", m.seq)))
+    ex.run()
+    assert node.events == [("at start", -1)] + [(k, s) for s in range(4) for k in ("residual", "deferred")]
+
 class WrongType(Node):
     def on_start(self) -> None:
         self.pub = self.create_publisher("ground/residual")

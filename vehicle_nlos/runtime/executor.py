@@ -94,6 +94,7 @@ class _Slot:
     busy: bool = False  # threaded: one of its callbacks runs (in its own thread or inline in another)
     respawning: bool = False  # threaded: it raised; its own thread re-creates it after respawn_delay
     rr: int = 0  # round-robin position over subscriptions
+    deferred: list[Callable[[], None]] = field(default_factory=list)  # threaded: Node.defer of the running callback
     cond: threading.Condition = field(default_factory=threading.Condition)
     thread: threading.Thread | None = None
 
@@ -217,6 +218,9 @@ class Executor:
     def _inject(self, entry: _Entry, msg: Message) -> None:
         raise NotImplementedError
 
+    def _defer(self, node: Node, fn: Callable[[], None]) -> None:
+        raise NotImplementedError
+
     # ------------------------------------------------------------ internals
 
     def _entry(self, resolved: str, topic: topic_table.Topic | None, who: str) -> _Entry:
@@ -314,6 +318,7 @@ class DeterministicExecutor(Executor):
         self._polling: Node | None = None
         self._polled: list[tuple[_Entry, Message]] = []
         self._held: dict[int, list[tuple[_Entry, Message]]] = {}  # a source's frame shown to lookaheads, undelivered
+        self._deferred: deque[tuple[Node, Callable[[], None]]] = deque()  # Node.defer, run once quiescent
         self._draining = False
         self._next_source = 0
         self._stopped = False
@@ -405,6 +410,10 @@ class DeterministicExecutor(Executor):
         self.monitor.record(entry.name, self._nominal(entry))
         self._queue.append((entry, msg))
 
+    def _defer(self, node: Node, fn: Callable[[], None]) -> None:
+        self._deferred.append((node, fn))
+        self._drain()  # outside a cascade: at once
+
     def _inject(self, entry: _Entry, msg: Message) -> None:
         self.start()
         if not self._draining:
@@ -458,11 +467,17 @@ class DeterministicExecutor(Executor):
             return
         self._draining = True
         try:
-            while self._queue:
-                entry, msg = self._queue.popleft()
-                for sub in entry.subs:
-                    if sub.active:
-                        self._invoke(self._slot_of[sub.node], sub.callback, msg)
+            while self._queue or self._deferred:
+                while self._queue:
+                    entry, msg = self._queue.popleft()
+                    for sub in entry.subs:
+                        if sub.active:
+                            self._invoke(self._slot_of[sub.node], sub.callback, msg)
+                if self._deferred:
+                    node, fn = self._deferred.popleft()
+                    slot = self._slot_of.get(node)
+                    if slot is not None and slot.node is node:
+                        self._invoke(slot, fn)
         finally:
             self._draining = False
 
@@ -605,6 +620,13 @@ class ThreadedExecutor(Executor):
         else:
             self._inject(entry, msg)
 
+    def _defer(self, node: Node, fn: Callable[[], None]) -> None:
+        slot = self._slot_of.get(node)
+        if slot is None or not getattr(self._local, "running", False):
+            fn()  # not in a callback of this executor: at once
+        else:
+            slot.deferred.append(fn)  # the slot is claimed by this thread until its callback has ended
+
     def _inject(self, entry: _Entry, msg: Message) -> None:
         self.monitor.record(entry.name, self._nominal(entry))
         for sub in entry.subs:
@@ -641,10 +663,15 @@ class ThreadedExecutor(Executor):
                 if self._claim_inline(slot):
                     try:
                         self._call(slot, sub.callback, msg)
+                        self._run_deferred(slot)  # now: the slot is released next (its publications queue up)
                     finally:
                         self._release(slot)
                 else:
                     self._enqueue(slot, sub, entry, msg)
+
+    def _run_deferred(self, slot: _Slot) -> None:
+        while slot.deferred:
+            self._call(slot, slot.deferred.pop(0))
 
     def _claim_inline(self, slot: _Slot) -> bool:
         """Claim a processing node for a callback in the current thread: only if nothing of it runs
@@ -717,6 +744,9 @@ class ThreadedExecutor(Executor):
         try:
             result = self._call(slot, fn, *args, timed=timed)
             self._flush()
+            if slot.deferred:  # Node.defer: after the chain this callback started
+                self._run_deferred(slot)
+                self._flush()
             return result
         finally:
             self._local.running = False

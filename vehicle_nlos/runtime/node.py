@@ -184,6 +184,16 @@ class Node:
         self._subscriptions.append(sub)
         return sub
 
+    def defer(self, fn: Callable[[], None]) -> None:
+        """Call ``fn()`` in this node once what the running callback published has been delivered.
+
+        For work the node's next message needs and this one's subscribers need not wait for (the
+        stabiliser's keyframe upkeep): the threaded executor runs it after the chain the callback
+        started in its thread, the deterministic one once the graph is quiescent. Outside a
+        callback it runs at once.
+        """
+        self._require_host()._defer(self, fn)
+
     def create_timer(self, period_s: float, callback: Callable[[], None]) -> Timer:
         """Call ``callback()`` every ``period_s`` seconds of executor clock (first call after one period)."""
         if not period_s > 0:
