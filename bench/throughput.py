@@ -33,9 +33,12 @@ One run, on the same drive per image size (960x540 and 1280x720 by default):
 Drives: the scenario sim_data/scenarios/moving_approach.yaml is rendered
 natively at each size (3 s of unique frames from t=3.5 s, the person
 approaching and emerging, encoded with the scenario's codec as a ping-pong to
-12 s; drive.yaml gets the exact first-frame homography) once into a cache
+60 s; drive.yaml gets the exact first-frame homography) once into a cache
 folder (~/.cache/vehicle_nlos/bench, or $VEHICLE_NLOS_BENCH_CACHE); a first
-run spends ~2 min rendering.
+run spends ~2 min rendering. 60 s, not the sim drives' 12: a replay's fixed
+start-up (imports, the graph, the tracker process, the first keyframe, ~0.4 s)
+was 10-15% of a 12-s replay's wall time, which a recorded drive of minutes
+does not pay per frame.
 
 Also printed, as a diagnostic: the replay in a child process with
 OPENBLAS_NUM_THREADS=1 (OpenBLAS's thread pool slows the nodes' small matrix
@@ -84,7 +87,7 @@ ROOT = Path(__file__).resolve().parents[1]
 SCENARIO = ROOT / "sim_data" / "scenarios" / "moving_approach.yaml"
 WINDOW_START_S = 3.5  # rendered window: the person approaches and emerges (t_emerge ~5.6 s)
 UNIQUE_S = 3.0
-DRIVE_S = 12.0
+DRIVE_S = 60.0
 BENCH_PKG = "vehicle_nlos_bench"
 WARMUP_S = 1.0  # latency: the first second (first keyframe, first allocations) is left out
 TARGET_RATIO = 0.5

@@ -56,13 +56,16 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, replace
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
-import scipy.sparse
 
 from vehicle_nlos import msgs
 from vehicle_nlos.errors import GeometryError
+
+if TYPE_CHECKING:
+    import scipy.sparse
 
 HALF_PI = math.pi / 2
 PHASE_ERROR = 2.5e-4  # rad: bound on cv2.phase's error (its polynomial atan2: 1.67e-4 measured; a test checks)
@@ -449,6 +452,8 @@ class GroundSampler:
         if m is not None and np.array_equal(m.H, H):
             m.uses += 1
             if m.scatter is None and m.uses >= 2:  # the camera is still: a sparse scatter matrix pays off
+                import scipy.sparse  # here: a tracker process, which never samples, starts 0.2 s sooner without it
+
                 m.scatter = scipy.sparse.csc_matrix(
                     (np.ones(m.cell.size, np.float32), (m.cell, np.flatnonzero(m.inside))),
                     shape=(m.counts.size, m.inside.size))

@@ -451,8 +451,8 @@ class Stabilizer:
         """The keyframe upkeep of the last tracked frame: top its features up, or make a new keyframe.
 
         The next frame needs it, the last frame's result does not, so a caller with a deadline runs
-        it after using that result (the stabiliser node: after publishing the ground patch, whose
-        chain to the CAN alert then does not wait for it; a new keyframe is ~3 ms at 960x540).
+        it after using that result (the stabiliser node: `Node.defer`, after the ground patch's
+        chain to the CAN alert has run; a new keyframe is ~3 ms at 960x540).
         `update` and `skip` run it first if the caller did not: the results are the same either way.
         """
         if self._upkeep is None:

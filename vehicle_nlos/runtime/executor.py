@@ -13,6 +13,7 @@ A subscription with a ``lookahead`` sees a source's frame as soon as it is
 polled; that frame is then delivered at the source's next poll, after the
 lookahead has seen the following one (the deliveries and their order do not
 change: the stabiliser tracks frame k+1 in a child process meanwhile).
+What a callback hands to ``Node.defer`` runs once the graph is quiescent.
 An exception in a callback propagates (with a note naming the node) unless the
 node has ``respawn=True``: then it is logged, the node is re-created and
 started at once (``respawn_delay`` is a live setting), and the run goes on.
@@ -28,6 +29,8 @@ back in one thread, with no thread hand-over, GIL hand-over or queueing per
 stage (bench/throughput.py splits the frame-to-CAN latency into the nodes'
 own time and this waiting). A subscriber that is busy gets the message in its
 keep-last queue instead, for its own thread (``inline=False``: always so).
+What a callback hands to ``Node.defer`` runs after the chain it started in
+its thread (right after the callback when the node itself ran inline).
 ``start()`` also takes the started graph out of the garbage collector's full
 scans (``freeze_gc``), which would stop every thread for tens of ms. Timers
 and ``now()`` run on CLOCK_MONOTONIC, the live cameras' clock; a timer fires
