@@ -7,6 +7,7 @@ drive's decoded video.
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 
 import numpy as np
@@ -16,6 +17,8 @@ from videos import read_video
 from vehicle_nlos import drive as drive_format
 from vehicle_nlos import msgs
 from vehicle_nlos.geometry import GroundSampler, Region
+from vehicle_nlos.nodes.stabilizer import Stabilizer as StabilizerNode
+from vehicle_nlos.runtime import DeterministicExecutor, Param, SourceNode, ThreadedExecutor
 from vehicle_nlos.stabilize import StabConfig, Stabilizer
 from vehicle_nlos.stabilize_process import SLOTS, TrackerProcess
 
@@ -147,3 +150,51 @@ def test_a_dead_child_is_reported_and_a_gone_parent_ends_the_child(process, driv
     orphan._conn.close()  # what the parent's exit does to the socket
     assert orphan._proc.wait(10.0) == 0
     orphan.close()  # idempotent after that
+
+
+class _Frames(SourceNode):
+    """Publishes `FRAMES` (grey, of the drive); ``paced``: each once the last one's patch is out
+    (`DELIVERED`), so a live run drops none."""
+
+    FRAMES: list[np.ndarray] = []
+    DELIVERED: dict[int, msgs.GroundPatch] = {}
+    PARAMS = {"paced": Param(False, "wait for the last frame's patch")}
+
+    def on_start(self) -> None:
+        self.pub = self.create_publisher("camera/image_raw")
+        self.k = 0
+
+    def poll(self) -> bool:
+        if self.k >= len(self.FRAMES):
+            return False
+        deadline = time.monotonic() + 10.0
+        while self.param("paced") and len(self.DELIVERED) < self.k and time.monotonic() < deadline:
+            time.sleep(0.002)
+        self.pub.publish(msgs.Image(stamp=self.k / 30, seq=self.k, image=self.FRAMES[self.k], encoding="mono8"))
+        self.k += 1
+        return True
+
+
+def _patches(executor, drive, tracker_process: bool, paced: bool) -> dict[int, msgs.GroundPatch]:
+    H0, frames = drive
+    _Frames.FRAMES = frames[:30]
+    executor.add_node(_Frames("camera", params={"paced": paced}))
+    executor.add_node(StabilizerNode("stabilizer", params={"image_to_ground": H0.ravel().tolist(),
+                                                          "tracker_process": tracker_process}))
+    got = _Frames.DELIVERED = {}
+    executor.subscribe("/ground/patch", lambda p: got.__setitem__(p.seq, p))
+    if isinstance(executor, ThreadedExecutor):
+        executor.run(until_sources_done=True, handle_signals=False, duration_s=60)
+    else:
+        executor.run()
+    return got
+
+
+def test_live_the_node_waits_for_each_frame_and_publishes_the_same_patches(drive):
+    """On the threaded executor there is no lookahead: each frame is a round trip to the child."""
+    live = _patches(ThreadedExecutor(shutdown_timeout_s=5.0), drive, tracker_process=True, paced=True)
+    here = _patches(DeterministicExecutor(), drive, tracker_process=False, paced=False)
+    assert len(here) == len(live) == 30 and sum(p.valid for p in live.values()) >= 25
+    for seq, p in live.items():
+        q = here[seq]
+        assert p.valid == q.valid and np.array_equal(p.H, q.H) and np.array_equal(p.values, q.values)
