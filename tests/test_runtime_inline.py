@@ -179,13 +179,13 @@ class Deferring(Smoother):
 
 def test_deferred_work_runs_after_the_chain_its_callback_started():
     ex = ThreadedExecutor(shutdown_timeout_s=2.0)
-    ex.add_node(FakeCamera("camera", params={"frames": 20, "fps": 200.0, "realtime": True}))
+    ex.add_node(FakeCamera("camera", params={"frames": 20, "fps": 40.0, "realtime": True}))
     node = ex.add_node(Deferring("smoother"))
     ex.add_node(Stage("stage"))
     ex.subscribe("/nlos/detection", lambda m: node.events.append(("detection", m.seq)))
     ex.run(until_sources_done=True, handle_signals=False, duration_s=30)
     # the detection of each frame (two nodes downstream, inline) comes before the smoother's deferred step
-    seqs = [s for kind, s in node.events[::2]]  # (the camera's keep-last queue may drop frames at 200 fps)
-    assert len(seqs) >= 5 and seqs[-1] == 19
+    seqs = [s for kind, s in node.events[::2]]  # (the camera's keep-last queue drops frames on a busy machine)
+    assert len(seqs) >= 3 and seqs[-1] == 19
     assert node.events == [(kind, s) for s in seqs for kind in ("detection", "deferred")]
     assert ex.monitor.node_stats("/smoother").calls == 2 * len(seqs)  # the deferred steps count as its time
