@@ -75,6 +75,8 @@ _TRACKING = {
                          None, None),
     "predict_max_px": ("the prediction holds when the fine pass lands within this of it (full-res px)", 0.0, 1000.0),
     "predict_retry_frames": ("tracked frames without a prediction after one failed (jolts, vibration)", 0, 100000),
+    "predict_refine": ("a failed prediction: the fine pass once more from where it landed before the coarse pass",
+                       None, None),
 }
 assert set(_TRACKING) == {f.name for f in fields(StabConfig)}
 

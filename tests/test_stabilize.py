@@ -200,6 +200,23 @@ def test_a_driving_car_is_predicted_and_a_shaking_one_goes_to_the_coarse_pass(mo
     assert len(coarse) >= 59 - len(predicted)
 
 
+def test_a_reversal_is_refined_from_the_failed_prediction_without_the_coarse_pass(monkeypatch):
+    """The motion reverses within a frame (the bench video's ping-pong; a jolt): the prediction fails,
+    and the fine pass repeated from where it landed is as good as the coarse pass and a fine pass."""
+    frames, Ht = drive(40, speed=2.0, vib_deg=0.0)
+    frames, Ht = frames + frames[-2::-1], np.concatenate([Ht, Ht[-2::-1]])  # back the way it came from frame 40
+    coarse: list[int] = []
+    orig = Stabilizer._coarse
+    monkeypatch.setattr(Stabilizer, "_coarse", lambda self, *a: coarse.append(self.frames) or orig(self, *a))
+    for refine in (True, False):
+        coarse.clear()
+        _, res = run(frames, Ht, StabConfig(predict_refine=refine))
+        err = [errors(r.H, h)[0] for r, h in zip(res, Ht)]
+        assert all(r.valid for r in res) and max(err[38:44]) < 0.3  # through the turn
+        retry = list(range(42, 42 + StabConfig().predict_retry_frames))  # after a failed prediction, as ever
+        assert coarse == ([2, *retry] if refine else [2, 41, *retry])  # frame 41 is the first one back
+
+
 def test_ransac_and_half_scale_also_track(moving):
     frames, Ht = moving
     for cfg in (StabConfig(method="ransac"), StabConfig(scale=0.5)):

@@ -36,11 +36,16 @@ and by ``tests/test_stabilize.py`` on exact synthetic warps):
   1.8-2.6 px from the final estimate against 2.5-4.7 px, whose long tail also
   forced the repeat of the fine pass on 35-50% of frames). The fine pass starts
   from it and the coarse pass is skipped, unless it fails or lands more than
-  ``predict_max_px`` away (a jolt, a reversal): then the coarse pass runs as
-  before, and after such a failure ``predict_retry_frames`` frames go straight
-  to it (vibration breaks constant velocity on nearly every frame). Measured
-  over the 8 moving drives x 6 start frames: corner median / p95 0.69 / 2.93 ->
-  0.63 / 2.65 px, ground 2.00 -> 1.87 cm, with 26% less stabiliser CPU.
+  ``predict_max_px`` away (a jolt, a reversal): then the fine pass is repeated
+  once from where it landed (``predict_refine``), which is kept if it stays
+  within ``retrack_px``, and otherwise the coarse pass runs as before; after
+  such a failure ``predict_retry_frames`` frames go straight to the coarse pass
+  (vibration breaks constant velocity on nearly every frame). Measured over the
+  8 moving drives x 6 start frames: corner median / p95 0.69 / 2.93 -> 0.63 /
+  2.65 px, ground 2.00 -> 1.87 cm, with 26% less stabiliser CPU. The repeat
+  instead of the coarse pass: 0.630 / 2.648 / 1.867 -> 0.631 / 2.690 / 1.852
+  (noise), and the slowest frames of the bench video, at its ping-pong's
+  turns, 10 -> 6.5 ms (p99 of ``update``).
 - **Keyframes bound drift.** Each new keyframe passes its own error on. So
   when features leave the view the keyframe is *kept* and topped up from its
   own candidate corners that are in view now; a new keyframe is made only when
@@ -188,6 +193,7 @@ class StabConfig:
     predict_velocity: bool = True  # fine pass first from the constant-velocity prediction
     predict_max_px: float = 6.0  # ... kept if it lands within this (full-res px) of it, else the coarse pass
     predict_retry_frames: int = 15  # after a prediction failed (jolts, vibration), this many frames without one
+    predict_refine: bool = True  # a failed prediction's fine estimate is tracked from once more before the coarse pass
 
     def __post_init__(self) -> None:
         if not 0.1 <= self.scale <= 1.0:
@@ -634,8 +640,9 @@ class Stabilizer:
         """Homography keyframe -> img with its correspondences, or the reason it failed.
 
         KLT: the fine pass from the constant-velocity prediction when there is one and it holds
-        (lands within ``predict_max_px`` of it), else a coarse estimate and the fine pass from
-        that; when the fine estimate lands more than ``retrack_px`` from where it started
+        (lands within ``predict_max_px`` of it), else once more from where it landed
+        (``predict_refine``: kept if it stays within ``retrack_px``), else a coarse estimate and
+        the fine pass from that; when the fine estimate lands more than ``retrack_px`` from where it started
         (re-acquisition, a jolt the coarse pass missed), the pre-warp was poor and the fine pass
         is repeated once from the new estimate.
         """
@@ -651,8 +658,13 @@ class Stabilizer:
                 if isinstance(res, tuple) and self._moved_px(res[0], predicted, res[2][res[4]]) <= self.cfg.predict_max_px:
                     G_pred = predicted
                 else:
-                    res = None
                     self._predict_pause = self.cfg.predict_retry_frames
+                    if self.cfg.predict_refine and isinstance(res, tuple):
+                        again = self._measure(img, res[0], rows)
+                        if (isinstance(again, tuple)
+                                and self._moved_px(again[0], res[0], again[2][again[4]]) <= self.cfg.retrack_px):
+                            return again
+                    res = None
             if res is None:
                 G_pred = self._coarse(small, G_pred)
         if res is None:

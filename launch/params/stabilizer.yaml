@@ -38,6 +38,8 @@ stabilizer:
     predict_max_px: 6.0     # (the 0-level fine pass converges from about half its 15 px window)
     predict_retry_frames: 15 # after a failed prediction (a jolt; vibration breaks constant velocity on every
                             # frame) 15 tracked frames go straight to the coarse pass: no wasted fine pass
+    predict_refine: true    # a failed prediction: the fine pass once more from where it landed, kept if it stays
+                            # within retrack_px (a reversal, a jolt: 10 -> 6.5 ms on such frames, as accurate)
     # --- keyframes (drift) ---
     kf_min_fraction: 0.6    # features below 60% of the keyframe's initial count: top up from its candidates in
                             # view, and only if that fails make a new keyframe (each new keyframe adds its error)
