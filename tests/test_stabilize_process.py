@@ -52,7 +52,7 @@ def test_results_are_the_in_process_ones_to_the_bit(drive):
     H0, frames = drive
     config = StabConfig(max_features=400)  # the config travels to the child
     here = Stabilizer(H0, frames[0].shape, config)
-    sampler = GroundSampler(Region(0.4, 2.5), frames[0].shape, H0)  # so does the region
+    sampler = GroundSampler(Region(0.4, 2.5), frames[0].shape, H0, psi_bins=400)  # and the sampler's settings
     tp = _process(H0, frames[0].shape, config, sampler)
     try:
         def feed(k: int) -> None:
@@ -82,7 +82,7 @@ def test_results_are_the_in_process_ones_to_the_bit(drive):
         for name in ("inside", "cell", "counts", "inv_counts"):
             x, y = getattr(maps, name), getattr(mine, name)
             assert x.dtype == y.dtype and x.shape == y.shape and np.array_equal(x, y), name
-        adopted = GroundSampler(Region(0.4, 2.5), frame.shape, H0)
+        adopted = GroundSampler(Region(0.4, 2.5), frame.shape, H0, psi_bins=400)
         adopted.adopt(maps)
         assert all(np.array_equal(x, y) for x, y in zip(adopted.sample(frame, a.H), sampler.sample(frame, a.H)))
     assert got[30][0].reason == "test gap"

@@ -68,7 +68,7 @@ class _Layout:
 
     @property
     def slot_bytes(self) -> int:
-        return sum(-(-k * np.dtype(t).itemsize // _ALIGN) * _ALIGN for _, k, t in self.parts)
+        return sum(_aligned(k * np.dtype(t).itemsize) for _, k, t in self.parts)
 
     def views(self, buf: memoryview | mmap.mmap) -> list[dict[str, np.ndarray]]:
         """Per slot, the flat array of each part, over ``buf``."""
@@ -77,9 +77,13 @@ class _Layout:
             offset, views = slot * self.slot_bytes, {}
             for name, k, t in self.parts:
                 views[name] = np.ndarray((k,), t, buf, offset)
-                offset += -(-k * np.dtype(t).itemsize // _ALIGN) * _ALIGN
+                offset += _aligned(k * np.dtype(t).itemsize)
             out.append(views)
         return out
+
+
+def _aligned(nbytes: int) -> int:
+    return -(-nbytes // _ALIGN) * _ALIGN
 
 
 def _shared_file() -> int:
@@ -120,12 +124,14 @@ class TrackerProcess:
             raise RuntimeError("tracker process: already set up")
         grid = sampler.grid.shape if sampler is not None else (0, 0)
         self.layout = layout = _Layout((int(image_shape[0]), int(image_shape[1])), grid)
-        region = sampler.region if sampler is not None else None
+        made_like = None if sampler is None else {  # the sampler's constructor arguments, H0 and the shape aside
+            "region": sampler.region, "cell_size": sampler.cell_size, "psi_bins": sampler.psi_bins,
+            "min_psi_bins": sampler.min_psi_bins, "min_visible": sampler.min_visible}
         size = SLOTS * layout.slot_bytes
         os.ftruncate(self._fd, size)
         self._map = mmap.mmap(self._fd, size)
         self._slots = layout.views(self._map)
-        self._conn.send((np.asarray(H0, np.float64), layout, config, region))
+        self._conn.send((np.asarray(H0, np.float64), layout, config, made_like))
 
     @property
     def outstanding(self) -> int:
@@ -207,11 +213,11 @@ class _Child:
     """The child's side: the tracker, the sampler, and the ring they read and write."""
 
     def __init__(self, conn: Connection, fd: int) -> None:
-        H0, self.layout, config, region = conn.recv()
+        H0, self.layout, config, made_like = conn.recv()
         self.ring = mmap.mmap(fd, SLOTS * self.layout.slot_bytes)
         self.slots = self.layout.views(self.ring)
         self.tracker = Stabilizer(H0, self.layout.shape, config)
-        self.sampler = GroundSampler(region, self.layout.shape, H0) if self.layout.cells else None
+        self.sampler = GroundSampler(image_shape=self.layout.shape, H0=H0, **made_like) if made_like else None
         if self.sampler is not None and self.sampler.grid.shape != self.layout.grid:
             raise RuntimeError(f"the child's grid is {self.sampler.grid.shape}, the parent's {self.layout.grid}")
         self.last_H: np.ndarray | None = None
