@@ -100,12 +100,12 @@ NO_IMAGE = np.zeros((0, 0), np.uint8)  # an invalid frame's image, as camera_ing
 # ====================================================================== memory figures
 
 
-def _status_kb(key: str) -> int:
-    """A field of /proc/self/status in kB (VmRSS: now, VmHWM: peak)."""
-    for line in Path("/proc/self/status").read_text().splitlines():
+def _status_kb(key: str, pid: str = "self") -> int:
+    """A field of /proc/PID/status in kB (VmRSS: now, VmHWM: peak)."""
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
         if line.startswith(key + ":"):
             return int(line.split()[1])
-    raise RuntimeError(f"{key} not in /proc/self/status")
+    raise RuntimeError(f"{key} not in /proc/{pid}/status")
 
 
 def _children_rss_kb() -> int:
@@ -113,9 +113,10 @@ def _children_rss_kb() -> int:
     total = 0
     for task in Path("/proc/self/task").iterdir():
         for pid in (task / "children").read_text().split():
-            for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-                if line.startswith("VmRSS:"):
-                    total += int(line.split()[1])
+            try:
+                total += _status_kb("VmRSS", pid)
+            except (OSError, RuntimeError):  # it ended meanwhile
+                pass
     return total
 
 

@@ -184,7 +184,7 @@ class Stabilizer(Node):
         gray = self._grey(msg)
         if self.tracker is None:
             return False
-        self.tracker.submit(gray, dropped=msg.dropped, reason="invalid camera frame")
+        self.process.submit(gray, dropped=msg.dropped, reason="invalid camera frame")
         return True
 
     def _track(self, msg: msgs.Image) -> StabResult | None:
@@ -205,7 +205,7 @@ class Stabilizer(Node):
                 self.log.debug("t=%.3f invalid: %s", msg.stamp, r.reason)
             return self._publish_invalid(msg, r.H, r.quality)
         self.pub.publish(self.sampler.patch(msg.image, r.H, stamp=msg.stamp, seq=msg.seq, quality=r.quality))
-        if isinstance(self.tracker, Tracker):
+        if self.process is None:
             self.defer(self.tracker.maintain)  # after the patch's chain to the CAN alert: the next frame needs it
 
     def _publish_invalid(self, msg: msgs.Image, H: np.ndarray, quality: msgs.StabQuality) -> None:

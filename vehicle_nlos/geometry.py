@@ -443,8 +443,8 @@ class GroundSampler:
         box, inside, X, Yneg, r2 = self._region_pixels(H)
         cell = self.grid.cell_index(binned_angle(X, Yneg, self.grid.n_psi), np.sqrt(r2, out=r2), inside=True)
         counts = np.bincount(cell, minlength=self.grid.n_psi * self.grid.n_rho)
-        return PixelMaps(H=H, box=box, inside=inside, cell=cell, counts=counts.astype(np.int32).reshape(self.grid.shape),
-                     inv_counts=self._inverse_counts(counts))
+        return PixelMaps(H=H, box=box, inside=inside, cell=cell,
+                         counts=counts.astype(np.int32).reshape(self.grid.shape), inv_counts=self._inverse_counts(counts))
 
     def _maps_for(self, H: np.ndarray) -> PixelMaps:
         H = np.asarray(H, dtype=np.float64)

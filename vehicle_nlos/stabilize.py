@@ -640,11 +640,10 @@ class Stabilizer:
         """Homography keyframe -> img with its correspondences, or the reason it failed.
 
         KLT: the fine pass from the constant-velocity prediction when there is one and it holds
-        (lands within ``predict_max_px`` of it), else once more from where it landed
-        (``predict_refine``: kept if it stays within ``retrack_px``), else a coarse estimate and
-        the fine pass from that; when the fine estimate lands more than ``retrack_px`` from where it started
-        (re-acquisition, a jolt the coarse pass missed), the pre-warp was poor and the fine pass
-        is repeated once from the new estimate.
+        (`_from_prediction`), else a coarse estimate and the fine pass from that; when the fine
+        estimate lands more than ``retrack_px`` from where it started (re-acquisition, a jolt the
+        coarse pass missed), the pre-warp was poor and the fine pass is repeated once from the new
+        estimate.
         """
         rows = None
         res = None
@@ -652,27 +651,41 @@ class Stabilizer:
             n = len(self._kf.pts)
             rows = np.arange(0, n, max(1, math.ceil(n / self.cfg.still_features)))
         elif self.cfg.tracker == "klt":
-            predicted = self._predicted()
-            if predicted is not None:
-                res = self._measure(img, predicted, rows)
-                if isinstance(res, tuple) and self._moved_px(res[0], predicted, res[2][res[4]]) <= self.cfg.predict_max_px:
-                    G_pred = predicted
-                else:
-                    self._predict_pause = self.cfg.predict_retry_frames
-                    if self.cfg.predict_refine and isinstance(res, tuple):
-                        again = self._measure(img, res[0], rows)
-                        if (isinstance(again, tuple)
-                                and self._moved_px(again[0], res[0], again[2][again[4]]) <= self.cfg.retrack_px):
-                            return again
-                    res = None
-            if res is None:
+            found = self._from_prediction(img)
+            if found is not None:
+                res, G_pred = found
+            else:
                 G_pred = self._coarse(small, G_pred)
         if res is None:
             res = self._measure(img, G_pred, rows)
-        if (isinstance(res, tuple) and self.cfg.tracker == "klt"
-                and self._moved_px(res[0], G_pred, res[2][res[4]]) > self.cfg.retrack_px):
+        klt = self.cfg.tracker == "klt"
+        if klt and isinstance(res, tuple) and not self._landed_near(res, G_pred, self.cfg.retrack_px):
             res = self._measure(img, res[0], rows)
         return res
+
+    def _from_prediction(self, img: np.ndarray) -> tuple[tuple, np.ndarray] | None:
+        """The fine pass from the constant-velocity prediction and where it started, if it holds.
+
+        It holds when it lands within ``predict_max_px`` of the prediction, or (``predict_refine``)
+        when a second fine pass from where it landed stays within ``retrack_px`` of that. A failure
+        pauses the prediction for ``predict_retry_frames``; None then (and with no prediction).
+        """
+        predicted = self._predicted()
+        if predicted is None:
+            return None
+        res = self._measure(img, predicted)
+        if self._landed_near(res, predicted, self.cfg.predict_max_px):
+            return res, predicted
+        self._predict_pause = self.cfg.predict_retry_frames
+        if self.cfg.predict_refine and isinstance(res, tuple):
+            again = self._measure(img, res[0])
+            if self._landed_near(again, res[0], self.cfg.retrack_px):
+                return again, res[0]
+        return None
+
+    def _landed_near(self, res, start: np.ndarray, limit_px: float) -> bool:
+        """A `_measure` result whose estimate moved the inliers at most ``limit_px`` from ``start``."""
+        return isinstance(res, tuple) and self._moved_px(res[0], start, res[2][res[4]]) <= limit_px
 
     def _predicted(self) -> np.ndarray | None:
         """Keyframe -> this frame by constant velocity: the last frame-to-frame motion applied again.

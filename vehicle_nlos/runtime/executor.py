@@ -320,7 +320,7 @@ class DeterministicExecutor(Executor):
         self._unanchored: list[Timer] = []
         self._polling: Node | None = None
         self._polled: list[tuple[_Entry, Message]] = []
-        self._held: dict[int, list[tuple[_Entry, Message]]] = {}  # a source's frame shown to lookaheads, undelivered
+        self._held: dict[_Slot, list[tuple[_Entry, Message]]] = {}  # a source's frame shown to lookaheads, undelivered
         self._deferred: deque[tuple[Node, Callable[[], None]]] = deque()  # Node.defer, run once quiescent
         self._draining = False
         self._next_source = 0
@@ -354,9 +354,9 @@ class DeterministicExecutor(Executor):
         if more is False and slot.node is node:
             slot.source_active = False
         batch = self._polled
-        held = self._held.pop(id(slot), [])
+        held = self._held.pop(slot, [])
         if more is not False and self._look_ahead(batch):
-            self._held[id(slot)], batch = batch, []
+            self._held[slot], batch = batch, []
         for entry, msg in held + batch:
             self._inject(entry, msg)
         return True
