@@ -15,14 +15,15 @@ parked camera shakes, so those are scored too), prints (default settings, then t
 Errors score the tracking, not the drive's deliberate calibration error: the
 reference of frame t is the drive's H0 moved by the true motion,
 ``H0 @ inv(T_0) @ T_t``. Alternatives: USAC_MAGSAC vs RANSAC, KLT vs ORB matching,
-full vs half resolution, the ground-edge margin (4 px also while moving, or 12 px always).
+full vs half resolution, the ground-edge margin (4 px also while moving, or 12 px always),
+the corner as a landmark (``corner_anchor``).
 
 One run is one sample: the keyframe chain is a random walk, and a change of 1e-4 px
 in one estimate can move a keyframe by a frame and a drive's p95 by 2-3x. So the
-default is also scored from start frames 0, 3, 7, 10, 14 and 17 (the start
-homography moved by the true motion) on the drives whose camera moves; the summary
-line is the geometric mean over those drives of each figure's mean over the start
-frames: compare settings on it, not on one drive's run. (Even that moves by ~10%
+default, and the default with ``corner_anchor`` on, are also scored from start frames
+0, 3, 7, 10, 14 and 17 (the start homography moved by the true motion) on the drives
+whose camera moves; their summary lines are the geometric mean over those drives of
+each figure's mean over the start frames: compare settings on it, not on one drive's run. (Even that moves by ~10%
 with the choice of start frames: 0, 7, 14 gave 0.57 px where 0..17 give 0.63.)
 
 Speed: the first moving drive's video, and the first parked one's, are upscaled to
@@ -62,6 +63,7 @@ VARIANTS = {
     "scale 0.5": {"scale": 0.5},
     "mask margin 4 px while moving too": {"mask_margin_moving_px": 0.0},
     "mask margin 12 px always": {"mask_margin_px": 12.0},
+    "corner anchor": {"corner_anchor": True},
 }
 
 
@@ -106,12 +108,13 @@ def score(frames, truth, H0, cfg: StabConfig, fps: float) -> dict:
 
 
 START_FRAMES = (0, 3, 7, 10, 14, 17)
+SPREAD = {"default": StabConfig(), "corner anchor": StabConfig(corner_anchor=True)}  # scored over START_FRAMES
 
 
-def spread(frames, truth, H0, fps: float) -> dict:
-    """Default settings scored from several start frames: figure -> list over START_FRAMES."""
+def spread(frames, truth, H0, fps: float, cfg: StabConfig) -> dict:
+    """Settings scored from several start frames: figure -> list over START_FRAMES."""
     M = H0 @ np.linalg.inv(truth[0])
-    runs = [score(frames[k:], truth[k:], M @ truth[k], StabConfig(), fps) for k in START_FRAMES]
+    runs = [score(frames[k:], truth[k:], M @ truth[k], cfg, fps) for k in START_FRAMES]
     return {key: [r[key] for r in runs] for key in ("corner_med", "corner_p95", "ground_med")}
 
 
@@ -184,7 +187,7 @@ def main() -> None:
         tmp = Path(tmpdir)
         drives = sim_drives(args.drives)
         first: dict[str, tuple] = {}
-        spreads = []
+        spreads: dict[str, list[dict]] = {}
         for yml in drives:
             if args.render:
                 yml = rerender(yml, tmp)
@@ -202,17 +205,18 @@ def main() -> None:
                       f"| valid {s['valid']:.0%}")
             moving = moves(truth)
             if moving:
-                sp = spread(frames, truth, d.image_to_ground, d.fps)
-                spreads.append(sp)
-                print(f"  {'default from frames ' + ','.join(map(str, START_FRAMES)):31s} corner px median "
-                      f"{' '.join(f'{v:.2f}' for v in sp['corner_med'])} p95 "
-                      f"{' '.join(f'{v:.2f}' for v in sp['corner_p95'])} | ground cm rms median "
-                      f"{' '.join(f'{v:.2f}' for v in sp['ground_med'])}")
+                for label, cfg in SPREAD.items():
+                    sp = spread(frames, truth, d.image_to_ground, d.fps, cfg)
+                    spreads.setdefault(label, []).append(sp)
+                    print(f"  {label + ' from frames ' + ','.join(map(str, START_FRAMES)):31s} corner px median "
+                          f"{' '.join(f'{v:.2f}' for v in sp['corner_med'])} p95 "
+                          f"{' '.join(f'{v:.2f}' for v in sp['corner_p95'])} | ground cm rms median "
+                          f"{' '.join(f'{v:.2f}' for v in sp['ground_med'])}")
             first.setdefault("moving" if moving else "parked", (frames, d.image_to_ground, d.fps, yml.parent.name))
-        if spreads:
+        for label, sps in spreads.items():
             def gmean(key: str) -> float:
-                return float(np.exp(np.mean([np.log(max(np.mean(sp[key]), 1e-3)) for sp in spreads])))
-            print(f"default over {len(spreads)} moving drives x {len(START_FRAMES)} start frames (geometric mean of "
+                return float(np.exp(np.mean([np.log(max(np.mean(sp[key]), 1e-3)) for sp in sps])))
+            print(f"{label} over {len(sps)} moving drives x {len(START_FRAMES)} start frames (geometric mean of "
                   f"the means): corner px median {gmean('corner_med'):.2f} p95 {gmean('corner_p95'):.2f} | "
                   f"ground cm rms median {gmean('ground_med'):.2f}")
         print("targets: corner median < 0.5 px, p95 < 1.5 px; ground < 1 cm within 3 m; >= 150 frames/s at 960x540")

@@ -77,6 +77,16 @@ _TRACKING = {
     "predict_retry_frames": ("tracked frames without a prediction after one failed (jolts, vibration)", 0, 100000),
     "predict_refine": ("a failed prediction: the fine pass once more from where it landed before the coarse pass",
                        None, None),
+    "corner_anchor": ("while moving, measure the corner on its edges and re-anchor each new keyframe on it",
+                      None, None),
+    "anchor_search_px": ("corner edges searched this far either side of the prediction (full-res px)", 1, 100),
+    "anchor_acquire_px": ("... and this far before the corner has been found (full-res px)", 1, 200),
+    "anchor_length_px": ("length of each corner edge measured (full-res px)", 10.0, 2000.0),
+    "anchor_drift_m": ("anchor filter: random step of the keyframe chain per keyframe on the ground (m)", 0.0, 1.0),
+    "anchor_drift_px": ("anchor filter: ... plus at the corner's pixel (px)", 0.0, 10.0),
+    "anchor_noise_px": ("anchor filter: error of one corner measurement (px)", 1e-6, 10.0),
+    "anchor_bias_px": ("anchor filter: part of that error averaging does not remove (px)", 0.0, 10.0),
+    "anchor_min_samples": ("corner measurements a keyframe needs before it is re-anchored", 1, 1000),
 }
 assert set(_TRACKING) == {f.name for f in fields(StabConfig)}
 

@@ -59,6 +59,24 @@ and by ``tests/test_stabilize.py`` on exact synthetic warps):
   frames of the median / p95 corner error and the median ground error, for
   240 / 480 / 720 / 960 features: 1.06 / 0.89 / 0.71 / 0.69 px, 4.1 / 3.7 / 2.9 /
   2.7 px, 2.6 / 2.1 / 1.9 / 1.9 cm. 720 is the default (~400 in view).
+- **The corner as a landmark** (``corner_anchor``, off by default). The chain's
+  random walk cannot be bounded by the features, which leave the view, but the
+  corner stays in it: `corner_anchor.measure_corner` finds its pixel on the wall
+  base and the vertical edge on every tracked frame while the image moves, and at
+  each new keyframe `corner_anchor.AnchorFilter` (a Kalman filter of the corner's
+  ground position under the calibration, the chain's offset from it and the
+  measurement's constant bias) shifts the new keyframe on the ground by the
+  offset it estimates. The corner's ground position is only as well known as the
+  first, distant measurements make it (a pixel is ~70 cm of depth at 20 m): the
+  filter weighs them with the homography's Jacobian there. Measured over the 8
+  moving drives x 6 start frames (0, 7, ... 35): corner median / p95 0.63 / 2.39
+  -> 0.43 / 1.73 px, ground 1.69 -> 1.46 cm; ``moving_fast_approach`` 2.65 ->
+  1.39 px median, ``moving_vibration_empty`` p95 3.8 -> 1.3 px. It costs ~1 ms a moving frame. A parked car never
+  engages it (its image does not move): those outputs are unchanged. It is off
+  because end to end (``bench/detection.py``) ``moving_walking_away`` then raised
+  a false APPROACHING: as the car passes the corner a near-wall artefact, there
+  with the anchor off too (MOTION at 6.6 s), was tracked across 8 deg of
+  bearing in one frame and passed the approach test.
 - **One run is one sample.** A change that moves an estimate by 1e-4 px can move
   a keyframe by a frame, and then the chain is another realisation of the same
   random walk: one drive's p95 varies 2-3x between start frames 0, 7 and 14. The
@@ -143,6 +161,7 @@ import cv2
 import numpy as np
 
 from vehicle_nlos import msgs
+from vehicle_nlos.corner_anchor import AnchorFilter, ground_jacobian, measure_corner
 from vehicle_nlos.errors import GeometryError, ParameterError
 
 StabState = msgs.StabState
@@ -194,6 +213,15 @@ class StabConfig:
     predict_max_px: float = 6.0  # ... kept if it lands within this (full-res px) of it, else the coarse pass
     predict_retry_frames: int = 15  # after a prediction failed (jolts, vibration), this many frames without one
     predict_refine: bool = True  # a failed prediction's fine estimate is tracked from once more before the coarse pass
+    corner_anchor: bool = False  # measure the corner on its edges while moving; re-anchor each new keyframe on it
+    anchor_search_px: int = 4  # edge search either side of the predicted corner (full-res px) ...
+    anchor_acquire_px: int = 12  # ... and before the corner has been found (the drive's calibration error)
+    anchor_length_px: float = 60.0  # length of each edge used (full-res px)
+    anchor_drift_m: float = 0.003  # the keyframe chain's random step per keyframe: on the ground (m) ...
+    anchor_drift_px: float = 0.05  # ... plus at the corner's pixel (px: the depth of a distant corner), for the filter
+    anchor_noise_px: float = 0.3  # error of one corner measurement (px): edges quantised to the pixel grid
+    anchor_bias_px: float = 0.1  # ... and its constant part, which averaging over frames does not remove (px)
+    anchor_min_samples: int = 3  # corner measurements a keyframe's frames need before it is corrected
 
     def __post_init__(self) -> None:
         if not 0.1 <= self.scale <= 1.0:
@@ -204,6 +232,14 @@ class StabConfig:
             raise ParameterError(f"unknown method {self.method!r}", key="method", expected="magsac or ransac")
         if self.min_inliers < 8 or self.min_features < self.min_inliers:
             raise ParameterError("min_inliers must be >= 8 and <= min_features", key="min_inliers")
+        acquire = f"1..anchor_acquire_px ({self.anchor_acquire_px})"
+        anchor_ranges = {"anchor_search_px": (1, self.anchor_acquire_px, acquire),
+                         "anchor_length_px": (10, math.inf, ">= 10 px"), "anchor_min_samples": (1, math.inf, ">= 1"),
+                         "anchor_drift_m": (0, math.inf, ">= 0 m"), "anchor_drift_px": (0, math.inf, ">= 0 px"),
+                         "anchor_noise_px": (1e-6, math.inf, "> 0 px"), "anchor_bias_px": (0, math.inf, ">= 0 px")}
+        for name, (lo, hi, expected) in anchor_ranges.items():
+            if not lo <= getattr(self, name) <= hi:
+                raise ParameterError(f"{getattr(self, name)!r} out of range", key=name, expected=expected)
 
     @classmethod
     def from_params(cls, params: dict) -> "StabConfig":
@@ -384,6 +420,12 @@ class Stabilizer:
         self._sharp_ref: np.ndarray | None = None  # running (x, y) sharpness of accepted frames
         self._last_quality = msgs.StabQuality()
         self._upkeep: tuple | None = None  # (G, H, image, half image, inlier positions) of a frame not yet maintained
+        self._anchor = AnchorFilter(cfg.anchor_drift_m, cfg.anchor_drift_px, cfg.anchor_noise_px, cfg.anchor_bias_px)
+        self._anchor_hops = 0  # keyframes made since the one whose measurements last updated the filter
+        self._anchor_obs: list[np.ndarray] = []  # ground positions of the corner measured since the last keyframe
+        self._anchor_vertical = np.array([0.0, -1.0])  # image direction of the vertical edge (last fit)
+        self._anchor_signs = (0.0, 0.0)  # grey-level step signs of (wall base, vertical edge), once learnt
+        self._anchor_hit = False  # the last measurement found the corner (the next may search its edges at once)
         self.frames = 0  # frames seen
         self.tracked = 0  # frames on which the tracker ran (not skipped as STATIC or rejected early)
 
@@ -451,6 +493,8 @@ class Stabilizer:
         self._kf.pts = np.ascontiguousarray((src[inl] if keep is None else self._kf.pts[keep]).reshape(-1, 1, 2),
                                             dtype=np.float32)
         self._upkeep = (G, H, img, small, dst[inl])
+        if cfg.corner_anchor and cfg.coarse_skip_max_px <= self._motion_px < math.inf:
+            self._measure_anchor(gray, H)
         return StabResult(H.copy(), quality, True)
 
     def maintain(self) -> None:
@@ -881,8 +925,47 @@ class Stabilizer:
         s1, s2 = _local_scale(G, pts.mean(axis=0))
         return max(abs(math.log(s1)), abs(math.log(s2))) > math.log1p(cfg.kf_max_deform)
 
+    def _measure_anchor(self, gray: np.ndarray, H: np.ndarray) -> None:
+        """Measure the corner on its edges in this frame (see `corner_anchor`) and keep its ground position."""
+        cfg = self.cfg
+        if self._anchor.x is not None:
+            g = self._anchor.x[:2]
+        else:  # not found yet: the drive's corner, then where the first measurements put it
+            g = np.mean(self._anchor_obs, axis=0) if self._anchor_obs else np.zeros(2)
+        Hinv = np.linalg.inv(H)
+        pred, along = _proj(Hinv, np.array([g, g + (0.0, -0.5)]))
+        search = cfg.anchor_search_px if self._anchor_obs or self._anchor.x is not None else cfg.anchor_acquire_px
+        m = measure_corner(gray, pred, along - pred, self._anchor_vertical, search_px=search,
+                           length_px=cfg.anchor_length_px, signs=self._anchor_signs, near_first=not self._anchor_hit)
+        self._anchor_hit = m is not None
+        if m is None:
+            return
+        self._anchor_vertical, self._anchor_signs = m.vertical_dir, m.signs
+        self._anchor_obs.append(_proj(H, m.corner[None])[0])
+
+    def _reanchor(self) -> None:
+        """At a new keyframe: fold the corner measured on the old keyframe's frames into the anchor filter
+        (`corner_anchor.AnchorFilter`) and shift the current estimate on the ground by its correction:
+        the keyframe chain's random walk is pulled back to a landmark that does not drift."""
+        obs, self._anchor_obs = self._anchor_obs, []
+        if len(obs) < self.cfg.anchor_min_samples or (self._anchor.x is None and self._anchor_hops > 0):
+            return
+        seen = np.mean(obs, axis=0)
+        Hinv = np.linalg.inv(self._H)
+        J = ground_jacobian(self._H, _proj(Hinv, seen[None])[0])
+        dx, dy = self._anchor.update(seen, J, len(obs), self._anchor_hops)
+        self._anchor_hops = 0
+        C = np.array([[1.0, 0.0, dx], [0.0, 1.0, dy], [0.0, 0.0, 1.0]])
+        self._H = C @ self._H
+        self._H /= self._H[2, 2]
+        self._last_Hp = self._H @ self._Sinv
+        self._remember_corner(self._H)
+
     def _make_keyframe(self, img: np.ndarray, small: np.ndarray, keep: np.ndarray) -> None:
         """The current frame becomes the keyframe: keep the tracked ground points, top up the rest."""
+        if self.cfg.corner_anchor:
+            self._reanchor()
+            self._anchor_hops += 1
         Hp = self._H @ self._Sinv
         mask = self.ground_mask(Hp, self._pshape)
         keep = keep.reshape(-1, 2)

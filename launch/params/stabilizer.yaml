@@ -44,6 +44,23 @@ stabilizer:
     kf_min_fraction: 0.6    # features below 60% of the keyframe's initial count: top up from its candidates in
                             # view, and only if that fails make a new keyframe (each new keyframe adds its error)
     kf_max_deform: 0.5      # re-key when the view has stretched 50% since the keyframe (pre-warped KLT copes)
+    # --- the corner as a landmark (vehicle_nlos/corner_anchor.py): bounds the keyframe chain's drift ---
+    corner_anchor: false    # while the image moves, measure the corner pixel on the wall base and the vertical
+                            # edge; each new keyframe is shifted on the ground by a Kalman filter's estimate of
+                            # the chain's offset from it (8 moving drives x 6 starts: corner median / p95
+                            # 0.63 / 2.39 -> 0.43 / 1.73 px, ground 1.69 -> 1.46 cm; parked: never engaged).
+                            # Off: with it, moving_walking_away raised a false APPROACHING in bench/detection.py
+                            # (a near-wall artefact as the car passes the corner, there with it off too, tipped
+                            # over the approach test)
+    anchor_search_px: 4     # edges searched +-4 px around the predicted corner ...
+    anchor_acquire_px: 12   # ... +-12 px until the corner is first found (the drive's calibration error)
+    anchor_length_px: 60.0  # px of each edge fitted, from the corner
+    anchor_drift_m: 0.003   # filter model: the chain's random step per keyframe, 3 mm on the ground ...
+    anchor_drift_px: 0.05   # ... plus 0.05 px at the corner (measured on the sim drives: 3-8 mm across the
+                            # view, 0.1 px along a distant corner's depth)
+    anchor_noise_px: 0.3    # one corner measurement's error (sim: 0.2-0.3 px rms; its edges are not anti-aliased)
+    anchor_bias_px: 0.1     # ... of which this much is a constant offset that averaging does not remove
+    anchor_min_samples: 3   # a keyframe is re-anchored once its frames gave 3 corner measurements
     # --- where features may be (points off the ground plane break a homography) ---
     max_range_m: 25.0       # ground within 25 m of the corner; beyond, pixels are metres long and texture smears
     mask_margin_px: 4.0     # features keep >= 4 px from the ground's edge (wall base, horizon)
