@@ -50,7 +50,7 @@ def test_results_are_the_in_process_ones_to_the_bit(drive):
     """Frames submitted two ahead (as the replay does), with a skipped frame and a drop reported:
     the same homographies and qualities as the tracker in this process, and the same maps."""
     H0, frames = drive
-    config = StabConfig(max_features=400)  # the config travels to the child
+    config = StabConfig(max_features=400, corner_anchor=True)  # the config travels to the child
     here = Stabilizer(H0, frames[0].shape, config)
     sampler = GroundSampler(Region(0.4, 2.5), frames[0].shape, H0, psi_bins=400)  # and the sampler's settings
     tp = _process(H0, frames[0].shape, config, sampler)
@@ -71,6 +71,7 @@ def test_results_are_the_in_process_ones_to_the_bit(drive):
         tp.close()
     assert sum(r.valid for r in want) >= len(frames) - 5  # a real track
     assert here.frames == len(frames)
+    assert here._anchor.x is not None  # the corner anchor took part (it moves the keyframes)
     for (a, maps), b, frame in zip(got, want, frames):
         assert (a.valid, a.reason, repr(a.quality)) == (b.valid, b.reason, repr(b.quality))  # repr: exact, NaN too
         assert np.array_equal(a.H, b.H)
