@@ -1,0 +1,81 @@
+"""Detection over several start times of each drive: how robust `bench/detection.py`'s verdicts are.
+
+    python bench/detection_starts.py [sim_data/NAME ...] [--starts 0,0.1,0.2,0.3] [--param node.key:=value ...]
+
+`bench/detection.py` replays each drive once, from its first frame, and one run is one
+sample: the stabiliser's keyframe chain, the background's and the noise estimates'
+warm-up and the detector's calibration are all one realisation, and a change that
+moves an estimate by 1e-4 px can turn a clean negative drive into a false alert or
+back (a near-wall artefact as a car passes the corner, a noise track at the end of
+the warm-up). This replays every drive from each of ``--starts`` (seconds of drive
+time: the replay then begins there, the CAN log keeps drive time) and prints, per
+drive, the first APPROACHING of each start, and in summary the negative runs with no
+APPROACHING and the approaching runs alerted >= 0.5 s before emergence, out of all
+runs. Compare settings (``--param``) on these counts, not on one run's verdicts.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import tempfile
+from pathlib import Path
+
+from vehicle_nlos import evaluate
+from vehicle_nlos.drive import load_truth
+from vehicle_nlos.msgs import AlertLevel
+from vehicle_nlos.replay import replay
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def first_approach(log: Path) -> float | None:
+    """Drive time of the first APPROACHING frame with a good CRC in a candump log, or None."""
+    return next((a.t for a in evaluate.read_alerts(log) if a.crc_ok and a.level == AlertLevel.APPROACHING), None)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("drives", nargs="*", help="drive folders or drive.yaml files (default: sim_data/*)")
+    ap.add_argument("--starts", default="0,0.1,0.2,0.3", help="comma-separated start times (s of drive time)")
+    ap.add_argument("--param", action="append", default=[], metavar="NODE.KEY:=VALUE",
+                    help="parameter override for every replay, as `vehicle-nlos replay --param` (repeatable)")
+    args = ap.parse_args(argv)
+    starts = [float(s) for s in args.starts.split(",")]
+    paths = ([Path(a) / "drive.yaml" if Path(a).is_dir() else Path(a) for a in args.drives] if args.drives else
+             sorted(p for p in (ROOT / "sim_data").glob("*/drive.yaml") if (p.parent / "truth.json").exists()))
+    clean = negatives = in_time = approaching = 0
+    leads: list[float] = []
+    with tempfile.TemporaryDirectory(prefix="nlos-starts-") as tmp:
+        for path in paths:
+            truth = load_truth(path.parent / "truth.json")
+            expect = evaluate.load_expect(path.parent / "truth.json")
+            t_emerge = min((p["t_emerge"] for p in truth.people if p.get("t_emerge") is not None), default=None)
+            is_approach = expect == "approach" if expect is not None else t_emerge is not None
+            firsts = []
+            for s in starts:
+                log = Path(tmp) / f"{path.parent.name}_{s}.log"
+                replay(path, can_log=log, start=s, params=args.param)
+                firsts.append(first_approach(log))
+            if is_approach:
+                approaching += len(firsts)
+                run_leads = [t_emerge - f for f in firsts if f is not None]
+                in_time += sum(1 for lead in run_leads if lead >= evaluate.LEAD_OK_S)
+                leads += run_leads
+                cells = " ".join("-" if f is None else f"{t_emerge - f:+.2f}" for f in firsts)
+                print(f"{path.parent.name:34s} approach  lead per start (s): {cells}")
+            else:
+                negatives += len(firsts)
+                clean += sum(1 for f in firsts if f is None)
+                cells = " ".join("clean" if f is None else f"APP@{f:.2f}" for f in firsts)
+                print(f"{path.parent.name:34s} negative  {cells}")
+    print(f"\nstarts {', '.join(map(str, starts))} s; params {args.param or 'defaults'}")
+    print(f"negative runs with no APPROACHING: {clean}/{negatives}")
+    print(f"approaching runs alerted >= {evaluate.LEAD_OK_S} s before emergence: {in_time}/{approaching}; "
+          f"median lead of the alerted runs {statistics.median(leads) if leads else float('nan'):.2f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
