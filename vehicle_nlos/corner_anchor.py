@@ -129,13 +129,13 @@ def _intersect(p1: np.ndarray, d1: np.ndarray, p2: np.ndarray, d2: np.ndarray) -
 def measure_corner(img: np.ndarray, predicted: np.ndarray, wall_dir: np.ndarray, vertical_dir: np.ndarray,
                    *, search_px: int, length_px: float, signs: tuple[float, float] = (0.0, 0.0),
                    min_step: float = 3.0, min_points: int = 12, min_inliers: float = 0.6,
-                   gate_px: float | None = None, near_first: bool = True) -> CornerMeasurement | None:
+                   near_first: bool = True) -> CornerMeasurement | None:
     """The corner pixel from the wall base and the vertical edge near ``predicted``, or None.
 
     ``img`` is the full-resolution grey frame, ``wall_dir`` the image direction of the wall
     base leaving the corner (toward the camera), ``vertical_dir`` that of the vertical edge
-    (upward); ``signs`` the steps' signs learnt before (0: take the stronger). ``gate_px``
-    refuses a corner farther than that from ``predicted`` (default: ``search_px``).
+    (upward); ``signs`` the steps' signs learnt before (0: take the stronger). A corner
+    farther than ``search_px`` from ``predicted`` is refused (the gate).
     ``near_first`` fits each edge's near end before its whole length (for a prediction or a
     direction that may be off: the first measurement, one after a miss); without it the whole
     length is searched along the given directions at once, at half the cost.
@@ -163,8 +163,7 @@ def measure_corner(img: np.ndarray, predicted: np.ndarray, wall_dir: np.ndarray,
         lines.append((fit[0], d))
         found_signs.append(sgn)
     corner = _intersect(*lines[0], *lines[1])
-    limit = search_px if gate_px is None else gate_px
-    if corner is None or math.hypot(*(corner - predicted)) > limit:
+    if corner is None or math.hypot(*(corner - predicted)) > search_px:
         return None
     return CornerMeasurement(corner=corner, vertical_dir=lines[1][1], signs=(found_signs[0], found_signs[1]))
 
