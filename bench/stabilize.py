@@ -20,7 +20,7 @@ the corner as a landmark (``corner_anchor``).
 
 One run is one sample: the keyframe chain is a random walk, and a change of 1e-4 px
 in one estimate can move a keyframe by a frame and a drive's p95 by 2-3x. So the
-default, and the default with ``corner_anchor`` on, are also scored from start frames
+default, and the default with ``corner_anchor`` off, are also scored from start frames
 0, 3, 7, 10, 14 and 17 (the start homography moved by the true motion) on the drives
 whose camera moves; their summary lines are the geometric mean over those drives of
 each figure's mean over the start frames: compare settings on it, not on one drive's run. (Even that moves by ~10%
@@ -63,7 +63,7 @@ VARIANTS = {
     "scale 0.5": {"scale": 0.5},
     "mask margin 4 px while moving too": {"mask_margin_moving_px": 0.0},
     "mask margin 12 px always": {"mask_margin_px": 12.0},
-    "corner anchor": {"corner_anchor": True},
+    "corner anchor off": {"corner_anchor": False},
 }
 
 
@@ -108,7 +108,7 @@ def score(frames, truth, H0, cfg: StabConfig, fps: float) -> dict:
 
 
 START_FRAMES = (0, 3, 7, 10, 14, 17)
-SPREAD = {"default": StabConfig(), "corner anchor": StabConfig(corner_anchor=True)}  # scored over START_FRAMES
+SPREAD = {"default": StabConfig(), "corner anchor off": StabConfig(corner_anchor=False)}  # scored over START_FRAMES
 
 
 def spread(frames, truth, H0, fps: float, cfg: StabConfig) -> dict:

@@ -82,6 +82,7 @@ _TRACKING = {
     "anchor_search_px": ("corner edges searched this far either side of the prediction (full-res px)", 1, 100),
     "anchor_acquire_px": ("... and this far before the corner has been found (full-res px)", 1, 200),
     "anchor_length_px": ("length of each corner edge measured (full-res px)", 10.0, 2000.0),
+    "anchor_max_wall_deg": ("a fitted wall base must run within this of the ground's -Y axis (deg)", 0.0, 90.0),
     "anchor_drift_m": ("anchor filter: random step of the keyframe chain per keyframe on the ground (m)", 0.0, 1.0),
     "anchor_drift_px": ("anchor filter: ... plus at the corner's pixel (px)", 0.0, 10.0),
     "anchor_noise_px": ("anchor filter: error of one corner measurement (px)", 1e-6, 10.0),

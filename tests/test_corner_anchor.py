@@ -162,7 +162,7 @@ def test_the_anchor_holds_a_fast_approach_to_the_corner():
     frames, ref = frames[:185], ref[:185]  # the car stops at ~frame 190; the corner is in view throughout
     free, anchored = [], []
     for start in (0, 7):
-        free.append(_corner_errors(frames[start:], ref[start:], ref[start], StabConfig()))
+        free.append(_corner_errors(frames[start:], ref[start:], ref[start], StabConfig(corner_anchor=False)))
         anchored.append(_corner_errors(frames[start:], ref[start:], ref[start], StabConfig(corner_anchor=True)))
     free, anchored = np.concatenate(free), np.concatenate(anchored)
     assert np.median(anchored) < 0.7 * np.median(free)
@@ -186,3 +186,27 @@ def test_anchor_settings_out_of_range_name_the_key(key, value):
     with pytest.raises(ParameterError) as e:
         StabConfig(**{key: value})
     assert key in str(e.value)
+
+
+def test_a_keyframe_whose_corner_is_not_the_landmark_is_refused():
+    f = AnchorFilter(drift_m=0.003, drift_px=0.05, noise_px=0.3, bias_px=0.1)
+    J = np.diag([0.01, 0.05])
+    for _ in range(4):
+        f.update(np.array([0.1, 0.4]), J, 10, 1)
+    x = f.x.copy()
+    assert np.array_equal(f.update(np.array([0.1, 0.4]) + J @ [3.0, 3.0], J, 10, 1), np.zeros(2))  # ~8 sigma off
+    assert np.array_equal(f.x, x)
+    assert np.any(f.update(np.array([0.1, 0.4]) + J @ [0.2, 0.0], J, 10, 1) != 0)  # within the noise: taken
+
+
+def test_a_textured_wall_that_misleads_the_search_leaves_the_tracker_as_it_was():
+    """The synthetic scene of test_stabilize has a textured wall as bright as the floor: the acquisition
+    finds a 'corner' 2.4 m off the landmark; its wall base does not run along -Y or its later keyframes
+    are refused by the gate, so the anchored output is the unanchored one, not 2.7 px off as it was
+    before those checks."""
+    from test_stabilize import drive, errors, run
+
+    frames, Hs = drive(75)
+    outs = [np.stack([r.H for r in run(frames, Hs, StabConfig(corner_anchor=on))[1]]) for on in (False, True)]
+    assert np.array_equal(outs[0], outs[1])
+    assert max(errors(h, t)[0] for h, t in zip(outs[1], Hs)) < 0.3

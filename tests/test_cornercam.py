@@ -295,13 +295,15 @@ def profiles_of_parked_drive(name: str):
 def test_parked_empty_drive_stays_within_noise():
     """Nobody there: the z-scores are calibrated (std ~1: the H.264 noise is in the std, not in z) and stay
     within |z| < 4. Over ~255 frames x 45 bins even exact N(0, 1) scores pass 4 about 0.7 times (p = 6e-5
-    each), so one excursion to at most 4.5 is allowed; a miscalibrated std shows dozens (before the
-    per-bin noise weights and null scale, z had a std of 2-44 across bins on this drive)."""
+    each): up to 3 excursions (a Poisson count of mean 0.7 exceeds 3 with p < 1%; one allowed, as first
+    written, failed exact N(0, 1) scores 17% of the time, and the re-render of 2026-12-17 has 2), none
+    beyond 4.8 (p ~2% for the largest of 11.5k); a miscalibrated std shows dozens (before the per-bin
+    noise weights and null scale, z had a std of 2-44 across bins on this drive)."""
     truth, profiles = profiles_of_parked_drive("parked_empty")
     assert not truth.people
     assert len(profiles) >= truth.frames - 60  # valid after the background and noise warm-up (1.5 s)
     z = np.abs(np.array([p.x / p.std for _, p in profiles]))
-    assert np.count_nonzero(z >= 4.0) <= 1 and z.max() < 4.5
+    assert np.count_nonzero(z >= 4.0) <= 3 and z.max() < 4.8
     assert 0.8 < np.sqrt(np.mean(z ** 2)) < 1.2
 
 

@@ -97,6 +97,22 @@ def test_mip_mapped_floor_matches_supersampling_and_point_sampling_aliases():
     assert np.std(shifted - mip) < 0.5 * np.std(shifted_point - point)
 
 
+
+def test_the_floor_next_to_the_wall_keeps_its_albedo_at_every_pyramid_level():
+    """A pixel's pyramid level follows its footprint, which shrinks as a car drives up. Texels under
+    the building are never seen, but the coarse levels average across the wall base: with the road's
+    albedo there, the sidewalk next to the wall was darker the coarser the level (6-8% at 8-32 cm
+    footprints) and brightened as the car came closer, a motion-made signal at bearings ~0 that the
+    detector took for a person on the moving drives. Plain floor (no texture), just outside both faces."""
+    spec = FloorSpec(extent=(-4.0, 4.0, -4.0, 4.0), contrast=0.0, grain=0.0, joint_spacing=0.0)
+    tex = FloorTexture(spec, seed=1)
+    along = np.linspace(-2.0, -0.2, 10)
+    X = np.concatenate([np.full(10, 0.02), along]).astype(np.float32)[:, None]  # 2 cm off the face X = 0, Y < 0
+    Y = np.concatenate([along, np.full(10, 0.02)]).astype(np.float32)[:, None]  # ... and off Y = 0, X < 0
+    for foot in (0.01, 0.08, 0.32):
+        a = tex.sample(X, Y, np.full((20, 1), foot, np.float32))[:, 0]
+        assert np.allclose(a, spec.sidewalk_albedo, rtol=2e-3), foot
+
 def test_sensor_noise_and_quantisation():
     spec = SensorSpec(full_well=7000, read_noise=5, exposure=1.0, gamma=2.2)
     sensor = Sensor(spec, seed=1)

@@ -36,7 +36,7 @@ measurements and `AnchorFilter` carries the constant part as a state.
 
 How the measurements correct the tracker, and why the drive's calibration
 limits it: `AnchorFilter`. `stabilize` uses it behind ``corner_anchor``
-(off by default; ``bench/stabilize.py`` prints both).
+(on by default; ``bench/stabilize.py`` prints it on and off).
 """
 
 from __future__ import annotations
@@ -53,11 +53,13 @@ class CornerMeasurement:
     """The corner pixel and what was fitted to find it."""
 
     corner: np.ndarray  # (2,) full-resolution pixel
+    wall_dir: np.ndarray  # (2,) unit direction of the wall base in the image, leaving the corner
     vertical_dir: np.ndarray  # (2,) unit direction of the vertical edge, upward in the image
     signs: tuple[float, float]  # sign of the grey-level step across (wall base, vertical edge)
 
 
 _NEAR_PX = 25.0  # length of the first, short fit of each edge (px from the corner)
+_GATE_CHI2 = 13.8  # a keyframe's corner this many squared sigmas from the filter's: refused (chi2, 2 dof, p = 1e-3)
 
 
 def _perp(d: np.ndarray) -> np.ndarray:
@@ -165,7 +167,8 @@ def measure_corner(img: np.ndarray, predicted: np.ndarray, wall_dir: np.ndarray,
     corner = _intersect(*lines[0], *lines[1])
     if corner is None or math.hypot(*(corner - predicted)) > search_px:
         return None
-    return CornerMeasurement(corner=corner, vertical_dir=lines[1][1], signs=(found_signs[0], found_signs[1]))
+    return CornerMeasurement(corner=corner, wall_dir=lines[0][1], vertical_dir=lines[1][1],
+                             signs=(found_signs[0], found_signs[1]))
 
 
 def ground_jacobian(H: np.ndarray, pixel: np.ndarray) -> np.ndarray:
@@ -193,7 +196,9 @@ class AnchorFilter:
     makes this work: seen from 20 m a pixel is ~70 cm of depth, from 3 m a few cm, so the distant
     measurements pin the chain across the view and leave depth to the chain, and as the corner
     comes closer they fix ``g`` (and ``b``) along it. After each update the chain is shifted by
-    ``-e`` (the returned shift).
+    ``-e`` (the returned shift). A keyframe whose corner is more than 3.7 sigma (chi-square, 2
+    degrees of freedom, p = 0.001) from where the filter expects it is refused: what was measured
+    is not the landmark the filter holds (a feature off the ground moves with parallax).
     """
 
     _OBS = np.hstack([np.eye(2), np.eye(2), np.zeros((2, 2))])
@@ -201,6 +206,7 @@ class AnchorFilter:
     def __init__(self, drift_m: float, drift_px: float, noise_px: float, bias_px: float) -> None:
         self.drift_m, self.drift_px, self.noise_px = drift_m, drift_px, noise_px
         self.x: np.ndarray | None = None  # [g (2), e (2), b (2)]
+        self.updates = 0  # keyframes folded in
         self.P = np.diag([1e4, 1e4, 0.0, 0.0, bias_px ** 2, bias_px ** 2])
 
     def update(self, seen: np.ndarray, J: np.ndarray, n: int, hops: int) -> np.ndarray:
@@ -213,8 +219,12 @@ class AnchorFilter:
         A = self._OBS.copy()
         A[:, 4:] = J
         S = A @ self.P @ A.T + (self.noise_px ** 2 / max(n, 1)) * (J @ J.T)
+        innovation = seen - A @ self.x
+        if self.updates and float(innovation @ np.linalg.solve(S, innovation)) > _GATE_CHI2:
+            return np.zeros(2)  # not the landmark the filter knows (something else found, or parallax)
+        self.updates += 1
         K = self.P @ A.T @ np.linalg.inv(S)
-        self.x = self.x + K @ (seen - A @ self.x)
+        self.x = self.x + K @ innovation
         self.P = (np.eye(6) - K @ A) @ self.P
         self.P = 0.5 * (self.P + self.P.T)
         shift = -self.x[2:4].copy()

@@ -59,7 +59,7 @@ and by ``tests/test_stabilize.py`` on exact synthetic warps):
   frames of the median / p95 corner error and the median ground error, for
   240 / 480 / 720 / 960 features: 1.06 / 0.89 / 0.71 / 0.69 px, 4.1 / 3.7 / 2.9 /
   2.7 px, 2.6 / 2.1 / 1.9 / 1.9 cm. 720 is the default (~400 in view).
-- **The corner as a landmark** (``corner_anchor``, off by default). The chain's
+- **The corner as a landmark** (``corner_anchor``). The chain's
   random walk cannot be bounded by the features, which leave the view, but the
   corner stays in it: `corner_anchor.measure_corner` finds its pixel on the wall
   base and the vertical edge on every tracked frame while the image moves, and at
@@ -69,14 +69,14 @@ and by ``tests/test_stabilize.py`` on exact synthetic warps):
   offset it estimates. The corner's ground position is only as well known as the
   first, distant measurements make it (a pixel is ~70 cm of depth at 20 m): the
   filter weighs them with the homography's Jacobian there. Measured over the 8
-  moving drives x 6 start frames (0, 7, ... 35): corner median / p95 0.63 / 2.39
-  -> 0.43 / 1.73 px, ground 1.69 -> 1.46 cm; ``moving_fast_approach`` 2.65 ->
-  1.39 px median, ``moving_vibration_empty`` p95 3.8 -> 1.3 px. It costs ~1 ms a moving frame. A parked car never
-  engages it (its image does not move): those outputs are unchanged. It is off
-  because end to end (``bench/detection.py``) ``moving_walking_away`` then raised
-  a false APPROACHING: as the car passes the corner a near-wall artefact, there
-  with the anchor off too (MOTION at 6.6 s), was tracked across 8 deg of
-  bearing in one frame and passed the approach test.
+  moving drives x 6 start frames (0, 7, ... 35): corner median / p95 0.59 / 2.38
+  -> 0.41 / 1.76 px, ground 1.69 -> 1.26 cm; ``moving_fast_approach`` 1.72 ->
+  0.89 px median, ``moving_vibration_empty`` p95 3.8 -> 2.0 px. It costs ~1 ms a
+  moving frame. A parked car never engages it (its image does not move): those
+  outputs are unchanged. (Before the simulator's near-wall fix of 2026-12-17 it
+  was off: the moving drives then had a near-wall artefact as the car passed the
+  corner, which the anchored realisations turned into false alerts on 2 of 16
+  moving negative runs; with the fix, 16 of 16 are clean with it.)
 - **One run is one sample.** A change that moves an estimate by 1e-4 px can move
   a keyframe by a frame, and then the chain is another realisation of the same
   random walk: one drive's p95 varies 2-3x between start frames 0, 7 and 14. The
@@ -213,10 +213,11 @@ class StabConfig:
     predict_max_px: float = 6.0  # ... kept if it lands within this (full-res px) of it, else the coarse pass
     predict_retry_frames: int = 15  # after a prediction failed (jolts, vibration), this many frames without one
     predict_refine: bool = True  # a failed prediction's fine estimate is tracked from once more before the coarse pass
-    corner_anchor: bool = False  # measure the corner on its edges while moving; re-anchor each new keyframe on it
+    corner_anchor: bool = True  # measure the corner on its edges while moving; re-anchor each new keyframe on it
     anchor_search_px: int = 4  # edge search either side of the predicted corner (full-res px) ...
     anchor_acquire_px: int = 12  # ... and before the corner has been found (the drive's calibration error)
     anchor_length_px: float = 60.0  # length of each edge used (full-res px)
+    anchor_max_wall_deg: float = 5.0  # the fitted wall base must run within this of the ground's -Y axis
     anchor_drift_m: float = 0.003  # the keyframe chain's random step per keyframe: on the ground (m) ...
     anchor_drift_px: float = 0.05  # ... plus at the corner's pixel (px: the depth of a distant corner), for the filter
     anchor_noise_px: float = 0.3  # error of one corner measurement (px): edges quantised to the pixel grid
@@ -234,7 +235,7 @@ class StabConfig:
             raise ParameterError("min_inliers must be >= 8 and <= min_features", key="min_inliers")
         acquire = f"1..anchor_acquire_px ({self.anchor_acquire_px})"
         anchor_ranges = {"anchor_search_px": (1, self.anchor_acquire_px, acquire),
-                         "anchor_length_px": (10, math.inf, ">= 10 px"), "anchor_min_samples": (1, math.inf, ">= 1"),
+                         "anchor_length_px": (10, math.inf, ">= 10 px"), "anchor_max_wall_deg": (0, 90, "0..90 deg"), "anchor_min_samples": (1, math.inf, ">= 1"),
                          "anchor_drift_m": (0, math.inf, ">= 0 m"), "anchor_drift_px": (0, math.inf, ">= 0 px"),
                          "anchor_noise_px": (1e-6, math.inf, "> 0 px"), "anchor_bias_px": (0, math.inf, ">= 0 px")}
         for name, (lo, hi, expected) in anchor_ranges.items():
@@ -937,6 +938,11 @@ class Stabilizer:
         search = cfg.anchor_search_px if self._anchor_obs or self._anchor.x is not None else cfg.anchor_acquire_px
         m = measure_corner(gray, pred, along - pred, self._anchor_vertical, search_px=search,
                            length_px=cfg.anchor_length_px, signs=self._anchor_signs, near_first=not self._anchor_hit)
+        if m is not None:
+            # the wall base must run along the ground's -Y axis, as the contract says the visible face does
+            g0, g1 = _proj(H, np.array([m.corner, m.corner + 20.0 * m.wall_dir]))
+            if math.degrees(abs(math.atan2(g1[0] - g0[0], g0[1] - g1[1]))) > cfg.anchor_max_wall_deg:
+                m = None
         self._anchor_hit = m is not None
         if m is None:
             return

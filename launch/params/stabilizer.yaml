@@ -45,16 +45,14 @@ stabilizer:
                             # view, and only if that fails make a new keyframe (each new keyframe adds its error)
     kf_max_deform: 0.5      # re-key when the view has stretched 50% since the keyframe (pre-warped KLT copes)
     # --- the corner as a landmark (vehicle_nlos/corner_anchor.py): bounds the keyframe chain's drift ---
-    corner_anchor: false    # while the image moves, measure the corner pixel on the wall base and the vertical
+    corner_anchor: true     # while the image moves, measure the corner pixel on the wall base and the vertical
                             # edge; each new keyframe is shifted on the ground by a Kalman filter's estimate of
                             # the chain's offset from it (8 moving drives x 6 starts: corner median / p95
-                            # 0.63 / 2.39 -> 0.43 / 1.73 px, ground 1.69 -> 1.46 cm; parked: never engaged).
-                            # Off: with it, moving_walking_away raised a false APPROACHING in bench/detection.py
-                            # (a near-wall artefact as the car passes the corner, there with it off too, tipped
-                            # over the approach test)
+                            # 0.59 / 2.38 -> 0.41 / 1.76 px, ground 1.69 -> 1.26 cm; parked: never engaged)
     anchor_search_px: 4     # edges searched +-4 px around the predicted corner ...
     anchor_acquire_px: 12   # ... +-12 px until the corner is first found (the drive's calibration error)
     anchor_length_px: 60.0  # px of each edge fitted, from the corner
+    anchor_max_wall_deg: 5.0 # a fitted wall base must run within 5 deg of the ground's -Y axis (the visible face)
     anchor_drift_m: 0.003   # filter model: the chain's random step per keyframe, 3 mm on the ground ...
     anchor_drift_px: 0.05   # ... plus 0.05 px at the corner (measured on the sim drives: 3-8 mm across the
                             # view, 0.1 px along a distant corner's depth)

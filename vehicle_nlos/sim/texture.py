@@ -4,6 +4,10 @@ A camera pixel integrates the floor over its footprint. Point-sampling a fine
 texture aliases as the vehicle moves (flicker no real camera shows), so the
 texture is kept as a Gaussian pyramid and each pixel reads the level whose texel
 matches the largest axis of its footprint (trilinear: two levels, blended).
+The texels under the building are never seen; they carry the sidewalk's paving,
+because the coarse levels average across the wall base: with the road's albedo
+there the floor next to the wall was 6-8% darker at 8-32 cm footprints and
+brightened as a car drove up (a signal at bearings ~0 that no real floor makes).
 """
 
 from __future__ import annotations
@@ -45,18 +49,21 @@ class FloorTexture:
         self.spec = spec
         rng = np.random.default_rng(seed)
         x0, x1, y0, y1 = spec.extent
-        w = int(round((x1 - x0) / spec.texel))
+        w_tex = int(round((x1 - x0) / spec.texel))
         h = int(round((y1 - y0) / spec.texel))
-        shape = (h, w)
+        shape = (h, w_tex)
         var = np.zeros(shape, np.float32)
         for cell, weight in ((400, 0.5), (100, 0.5), (25, 0.5), (6, 0.4)):
             var += weight * _octave_noise(rng, shape, cell)
         var *= spec.contrast / max(float(var.std()), 1e-6)
         var += spec.grain * rng.standard_normal(shape).astype(np.float32)
-        X = (x0 + (np.arange(w, dtype=np.float32) + 0.5) * spec.texel)[None, :]
+        X = (x0 + (np.arange(w_tex, dtype=np.float32) + 0.5) * spec.texel)[None, :]
         Y = (y0 + (np.arange(h, dtype=np.float32) + 0.5) * spec.texel)[:, None]
-        walk = ((X >= 0) & (X < spec.sidewalk_width) & (Y < spec.sidewalk_width)) | \
-               ((Y >= 0) & (Y < spec.sidewalk_width) & (X < spec.sidewalk_width))
+        # the paving also runs on under the building (X < 0, Y < 0), which nobody sees: the pyramid's
+        # coarse levels average texels across the wall base, and a road albedo there darkened the floor
+        # next to the wall by how coarse a level the pixel read, so it brightened as a car drove up
+        w = spec.sidewalk_width
+        walk = (X < w) & (Y < w) if w > 0 else np.zeros((h, w_tex), bool)  # both faces' paving, and under the building
         base = np.where(walk, spec.sidewalk_albedo, spec.albedo).astype(np.float32)
         if spec.joint_spacing > 0:
             half_joint = 0.006
