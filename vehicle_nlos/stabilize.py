@@ -70,9 +70,14 @@ and by ``tests/test_stabilize.py`` on exact synthetic warps):
   first, distant measurements make it (a pixel is ~70 cm of depth at 20 m): the
   filter weighs them with the homography's Jacobian there. Measured over the 8
   moving drives x 6 start frames (0, 7, ... 35): corner median / p95 0.59 / 2.38
-  -> 0.41 / 1.76 px, ground 1.69 -> 1.26 cm; ``moving_fast_approach`` 1.72 ->
+  -> 0.41 / 1.73 px, ground 1.69 -> 1.25 cm; ``moving_fast_approach`` 1.72 ->
   0.89 px median, ``moving_vibration_empty`` p95 3.8 -> 2.0 px. It costs ~1 ms a
-  moving frame. A parked car never engages it (its image does not move): those
+  moving frame. A measured wall base that does not run along the ground's -Y axis
+  (``anchor_max_wall_deg``) is dropped, and the filter refuses a keyframe whose
+  corner is 3.7 sigma from its own: on ``tests/test_stabilize.py``'s synthetic
+  scene, whose textured wall is as bright as the floor, the search locks onto a
+  point 2.4 m off, and the output stays exactly the unanchored one (2.7 px off
+  before those checks). A parked car never engages it (its image does not move): those
   outputs are unchanged. (Before the simulator's near-wall fix of 2026-12-17 it
   was off: the moving drives then had a near-wall artefact as the car passed the
   corner, which the anchored realisations turned into false alerts on 2 of 16

@@ -48,7 +48,7 @@ stabilizer:
     corner_anchor: true     # while the image moves, measure the corner pixel on the wall base and the vertical
                             # edge; each new keyframe is shifted on the ground by a Kalman filter's estimate of
                             # the chain's offset from it (8 moving drives x 6 starts: corner median / p95
-                            # 0.59 / 2.38 -> 0.41 / 1.76 px, ground 1.69 -> 1.26 cm; parked: never engaged)
+                            # 0.59 / 2.38 -> 0.41 / 1.73 px, ground 1.69 -> 1.25 cm; parked: never engaged)
     anchor_search_px: 4     # edges searched +-4 px around the predicted corner ...
     anchor_acquire_px: 12   # ... +-12 px until the corner is first found (the drive's calibration error)
     anchor_length_px: 60.0  # px of each edge fitted, from the corner
