@@ -20,9 +20,10 @@ line with outliers dropped, and intersected. The step's sign is learnt on the
 first measurement, so a person coming out at the corner does not capture the
 search if they are brighter than the street behind them; a darker one makes a
 step of the edge's own sign at the foot of the vertical edge and can pull the
-corner by up to ``search_px`` (the gate) while they stand there. A measurement is refused when either edge is weak (median step
-below ``min_step``), has too few points or inliers, or lies far from the
-prediction; the stabiliser then simply goes without it.
+corner by up to ``search_px`` (the gate) while they stand there. A measurement
+is refused when either edge is weak (median step below ``min_step``), has too
+few points or inliers, or lies far from the prediction; the stabiliser then
+simply goes without it.
 
 Accuracy on the sim's drives (the true homography plus 1.5 px of prediction
 error): the edges are rendered without anti-aliasing, so a near-vertical edge
@@ -191,8 +192,9 @@ class AnchorFilter:
     near floor, so its error is a small ground-to-ground motion, a few mm wherever the corner is in
     the image) plus ``drift_px`` pixels at the corner (the depth of a distant corner, which those
     features fix poorly; measured on the sim drives without the anchor: 3-8 mm across the view and
-    ~0.1 px along a distant corner's depth per keyframe). Each keyframe's frames measure ``g + e + J b`` with ``noise_px`` of independent error
-    per measurement, ``J`` the homography's Jacobian at the corner (metres per px). ``J`` is what
+    ~0.1 px along a distant corner's depth per keyframe). Each keyframe's frames measure ``g + e + J b``
+    with ``noise_px`` of independent error per measurement, ``J`` the homography's Jacobian at the
+    corner (metres per px). ``J`` is what
     makes this work: seen from 20 m a pixel is ~70 cm of depth, from 3 m a few cm, so the distant
     measurements pin the chain across the view and leave depth to the chain, and as the corner
     comes closer they fix ``g`` (and ``b``) along it. After each update the chain is shifted by

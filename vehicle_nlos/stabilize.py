@@ -240,7 +240,8 @@ class StabConfig:
             raise ParameterError("min_inliers must be >= 8 and <= min_features", key="min_inliers")
         acquire = f"1..anchor_acquire_px ({self.anchor_acquire_px})"
         anchor_ranges = {"anchor_search_px": (1, self.anchor_acquire_px, acquire),
-                         "anchor_length_px": (10, math.inf, ">= 10 px"), "anchor_max_wall_deg": (0, 90, "0..90 deg"), "anchor_min_samples": (1, math.inf, ">= 1"),
+                         "anchor_length_px": (10, math.inf, ">= 10 px"), "anchor_max_wall_deg": (0, 90, "0..90 deg"),
+                         "anchor_min_samples": (1, math.inf, ">= 1"),
                          "anchor_drift_m": (0, math.inf, ">= 0 m"), "anchor_drift_px": (0, math.inf, ">= 0 px"),
                          "anchor_noise_px": (1e-6, math.inf, "> 0 px"), "anchor_bias_px": (0, math.inf, ">= 0 px")}
         for name, (lo, hi, expected) in anchor_ranges.items():
@@ -957,7 +958,11 @@ class Stabilizer:
     def _reanchor(self) -> None:
         """At a new keyframe: fold the corner measured on the old keyframe's frames into the anchor filter
         (`corner_anchor.AnchorFilter`) and shift the current estimate on the ground by its correction:
-        the keyframe chain's random walk is pulled back to a landmark that does not drift."""
+        the keyframe chain's random walk is pulled back to a landmark that does not drift.
+
+        The filter starts only from the first keyframe's measurements, whose homography is the drive's
+        calibration (the chain's offset is zero there by definition): a drive whose first keyframe gives
+        fewer than ``anchor_min_samples`` of them is not anchored at all."""
         obs, self._anchor_obs = self._anchor_obs, []
         if len(obs) < self.cfg.anchor_min_samples or (self._anchor.x is None and self._anchor_hops > 0):
             return
