@@ -22,17 +22,11 @@ import sys
 import tempfile
 from pathlib import Path
 
+from detection import drives  # the same drive list as bench/detection.py (this folder is on sys.path)
+
 from vehicle_nlos import evaluate
 from vehicle_nlos.drive import load_truth
-from vehicle_nlos.msgs import AlertLevel
 from vehicle_nlos.replay import replay
-
-ROOT = Path(__file__).resolve().parents[1]
-
-
-def first_approach(log: Path) -> float | None:
-    """Drive time of the first APPROACHING frame with a good CRC in a candump log, or None."""
-    return next((a.t for a in evaluate.read_alerts(log) if a.crc_ok and a.level == AlertLevel.APPROACHING), None)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -43,32 +37,29 @@ def main(argv: list[str] | None = None) -> int:
                     help="parameter override for every replay, as `vehicle-nlos replay --param` (repeatable)")
     args = ap.parse_args(argv)
     starts = [float(s) for s in args.starts.split(",")]
-    paths = ([Path(a) / "drive.yaml" if Path(a).is_dir() else Path(a) for a in args.drives] if args.drives else
-             sorted(p for p in (ROOT / "sim_data").glob("*/drive.yaml") if (p.parent / "truth.json").exists()))
     clean = negatives = in_time = approaching = 0
     leads: list[float] = []
     with tempfile.TemporaryDirectory(prefix="nlos-starts-") as tmp:
-        for path in paths:
-            truth = load_truth(path.parent / "truth.json")
-            expect = evaluate.load_expect(path.parent / "truth.json")
-            t_emerge = min((p["t_emerge"] for p in truth.people if p.get("t_emerge") is not None), default=None)
-            is_approach = expect == "approach" if expect is not None else t_emerge is not None
-            firsts = []
+        for path in drives(args.drives):
+            truth_path = path.parent / "truth.json"
+            truth, expect = load_truth(truth_path), evaluate.load_expect(truth_path)
+            scores = []
             for s in starts:
                 log = Path(tmp) / f"{path.parent.name}_{s}.log"
                 replay(path, can_log=log, start=s, params=args.param)
-                firsts.append(first_approach(log))
-            if is_approach:
-                approaching += len(firsts)
-                run_leads = [t_emerge - f for f in firsts if f is not None]
+                scores.append(evaluate.score_drive(evaluate.read_alerts(log), truth, path.parent.name, expect))
+            if scores[0].approaching:
+                approaching += len(scores)
+                run_leads = [sc.lead_s for sc in scores if sc.lead_s is not None]
                 in_time += sum(1 for lead in run_leads if lead >= evaluate.LEAD_OK_S)
                 leads += run_leads
-                cells = " ".join("-" if f is None else f"{t_emerge - f:+.2f}" for f in firsts)
+                cells = " ".join("-" if sc.lead_s is None else f"{sc.lead_s:+.2f}" for sc in scores)
                 print(f"{path.parent.name:34s} approach  lead per start (s): {cells}")
             else:
-                negatives += len(firsts)
-                clean += sum(1 for f in firsts if f is None)
-                cells = " ".join("clean" if f is None else f"APP@{f:.2f}" for f in firsts)
+                negatives += len(scores)
+                clean += sum(1 for sc in scores if sc.t_first_approach is None)
+                cells = " ".join("clean" if sc.t_first_approach is None else f"APP@{sc.t_first_approach:.2f}"
+                                 for sc in scores)
                 print(f"{path.parent.name:34s} negative  {cells}")
     print(f"\nstarts {', '.join(map(str, starts))} s; params {args.param or 'defaults'}")
     print(f"negative runs with no APPROACHING: {clean}/{negatives}")

@@ -175,9 +175,9 @@ def measure_corner(img: np.ndarray, predicted: np.ndarray, wall_dir: np.ndarray,
 def ground_jacobian(H: np.ndarray, pixel: np.ndarray) -> np.ndarray:
     """d(ground)/d(pixel) (2x2, metres per px) of the homography ``H`` at ``pixel``."""
     x, y = float(pixel[0]), float(pixel[1])
-    p = H @ np.array([x, y, 1.0])
-    w = p[2]
-    return (H[:2, :2] * w - np.outer(p[:2], H[2, :2])) / (w * w)
+    pt = np.array([[x, y]])
+    q = ((pt @ H[:2, :2].T + H[:2, 2]) / (pt @ H[2, :2] + H[2, 2])[:, None])[0]  # as stabilize._proj does it
+    return (H[:2, :2] - np.outer(q, H[2, :2])) / (H[2, 0] * x + H[2, 1] * y + H[2, 2])
 
 
 class AnchorFilter:

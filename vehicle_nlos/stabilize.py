@@ -364,11 +364,7 @@ def _sharpness(img: np.ndarray) -> np.ndarray:
 
 def _local_scale(H: np.ndarray, pt: np.ndarray) -> tuple[float, float]:
     """Singular values of the Jacobian of H at pt (local stretch of the map)."""
-    x, y = float(pt[0]), float(pt[1])
-    w = H[2, 0] * x + H[2, 1] * y + H[2, 2]
-    q = _proj(H, np.array([[x, y]]))[0]
-    J = (H[:2, :2] - np.outer(q, H[2, :2])) / w
-    s = np.linalg.svd(J, compute_uv=False)
+    s = np.linalg.svd(ground_jacobian(H, pt), compute_uv=False)
     return float(s[0]), float(s[1])
 
 
