@@ -63,70 +63,91 @@ _NEAR_PX = 25.0  # length of the first, short fit of each edge (px from the corn
 _GATE_CHI2 = 13.8  # a keyframe's corner this many squared sigmas from the filter's: refused (chi2, 2 dof, p = 1e-3)
 
 
-def _perp(d: np.ndarray) -> np.ndarray:
-    return np.array([-d[1], d[0]])
+def _edge_points(img: np.ndarray, starts: np.ndarray, dirs: np.ndarray, length: float, search: int,
+                 signs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+    """Sub-pixel points of the strongest step along normals of E rays (both edges in one pass).
 
-
-def _edge_points(img: np.ndarray, start: np.ndarray, direction: np.ndarray, length: float, search: int,
-                 sign: float) -> tuple[np.ndarray, np.ndarray, float]:
-    """Sub-pixel points of the strongest step (of ``sign``; 0 = either) along normals of a ray.
-
-    Returns the points (K, 2), their step strengths (grey levels per px, of the chosen sign)
-    and the sign found (the median's when ``sign`` is 0).
+    Ray ``e`` starts at ``starts[e]`` along the unit ``dirs[e]``; its step is of sign ``signs[e]``
+    (0 = either: the median's is taken and returned). Returns the points (E, K, 2), their step
+    strengths (E, K; grey levels per px, of the chosen sign), which of them are in view (E, K;
+    only those are valid) and the signs (E,); None when an edge has fewer than 3 points in view.
     """
     h, w = img.shape
-    normal = _perp(direction)
+    normals = dirs[:, ::-1] * (-1.0, 1.0)
     t = np.arange(3.0, length)
-    base = start[None, :] + t[:, None] * direction[None, :]
+    base = starts[:, None, :] + t[None, :, None] * dirs[:, None, :]
     pad = search + 2
-    inside = (base[:, 0] >= pad) & (base[:, 0] < w - 1 - pad) & (base[:, 1] >= pad) & (base[:, 1] < h - 1 - pad)
-    base = base[inside]
-    if len(base) < 3:
-        return np.empty((0, 2)), np.empty(0), sign
+    bx, by = base[..., 0], base[..., 1]
+    inside = (bx >= pad) & (bx < w - 1 - pad) & (by >= pad) & (by < h - 1 - pad)
+    if inside.sum(axis=1).min() < 3:
+        return None
     s = np.arange(-search - 1, search + 2, dtype=np.float64)
-    P = base[:, None, :] + s[None, :, None] * normal[None, None, :]
-    x0, y0 = np.floor(P.reshape(-1, 2).min(axis=0)).astype(int)
-    x1, y1 = np.ceil(P.reshape(-1, 2).max(axis=0)).astype(int) + 2
-    x0, y0 = max(x0, 0), max(y0, 0)
+    P = base[:, :, None, :] + s[None, None, :, None] * normals[:, None, None, :]  # (E, K, S, 2)
+    ends = P[:, [0, -1]][:, :, [0, -1]].reshape(-1, 2)  # the corners of each edge's band of samples
+    x0, y0 = np.maximum(np.floor(ends.min(axis=0)).astype(int), 0)
+    x1, y1 = np.ceil(ends.max(axis=0)).astype(int) + 2
     roi = img[y0:y1, x0:x1].astype(np.float32)  # only the pixels sampled: the frame stays uint8
-    v = cv2.remap(roi, (P[..., 0] - x0).astype(np.float32), (P[..., 1] - y0).astype(np.float32), cv2.INTER_LINEAR)
-    g = 0.5 * (v[:, 2:] - v[:, :-2]).astype(np.float64)  # d grey / d s at s[1:-1]
-    if sign == 0:
-        sign = float(np.sign(np.median(g[np.arange(len(g)), np.argmax(np.abs(g), axis=1)]))) or 1.0
-    g = g * sign
-    i = np.clip(np.argmax(g[:, 1:-1], axis=1) + 1, 1, g.shape[1] - 2)
-    rows = np.arange(len(i))
-    a, b, c = g[rows, i - 1], g[rows, i], g[rows, i + 1]
+    E, K, S = P.shape[:3]
+    grid = (P - (x0, y0)).astype(np.float32).reshape(E * K, S, 2)
+    v = cv2.remap(roi, grid, None, cv2.INTER_LINEAR)  # out of view: 0, and those points are not valid
+    g = (0.5 * (v[:, 2:] - v[:, :-2]).astype(np.float64)).reshape(E, K, S - 2)  # d grey / d s at s[1:-1]
+    signs = signs.copy()
+    for e in [e for e, sign in enumerate(signs.tolist()) if sign == 0]:
+        ge = g[e][inside[e]]
+        signs[e] = float(np.sign(np.median(ge[np.arange(len(ge)), np.argmax(np.abs(ge), axis=1)]))) or 1.0
+    g *= signs[:, None, None]
+    i = np.argmax(g[..., 1:-1], axis=2) + 1
+    at = (np.arange(E * K) * (S - 2)).reshape(E, K) + i  # the peak's index in g.ravel()
+    flat = g.ravel()
+    a, b, c = flat[at - 1], flat[at], flat[at + 1]
     den = a - 2.0 * b + c
     off = np.where(den < 0, 0.5 * (a - c) / np.where(den < 0, den, -1.0), 0.0)
     pos = s[1:-1][i] + np.clip(off, -0.5, 0.5)
-    return base + pos[:, None] * normal[None, :], b, sign
+    return base + pos[..., None] * normals[:, None, :], b, inside, signs
 
 
-def _fit_line(pts: np.ndarray, min_inliers: float) -> tuple[np.ndarray, np.ndarray] | None:
-    """Total-least-squares line (point, unit direction) with points > max(1 px, 2.5 sigma) off dropped."""
-    keep = np.ones(len(pts), bool)
-    for _ in range(3):
-        q = pts[keep]
-        if len(q) < 2:
+def _fit_lines(pts: np.ndarray, valid: np.ndarray, min_inliers: float) -> tuple[np.ndarray, np.ndarray] | None:
+    """Total-least-squares lines (points (E, 2), unit directions (E, 2)) through the valid points of
+    each of E edges, points > max(1 px, 2.5 sigma) off dropped; None when an edge keeps too few.
+
+    Each pass needs only the kept points' moments, taken about each edge's first point so that
+    they stay small."""
+    d = pts - pts[:, :1, :]
+    dd = d[..., :, None] * d[..., None, :]
+    keep = valid
+    for k in range(3):
+        w = keep.astype(np.float64)
+        n = w.sum(axis=1)
+        if n.min() < 2:
             return None
-        m = q.mean(axis=0)
-        dx, dy = (q - m).T
-        theta = 0.5 * math.atan2(2.0 * float(dx @ dy), float(dx @ dx - dy @ dy))  # principal axis
-        d = np.array([math.cos(theta), math.sin(theta)])
-        res = (pts - m) @ _perp(d)
-        keep = np.abs(res) < max(1.0, 2.5 * math.sqrt(float(np.mean(res[keep] ** 2))))
-    if keep.mean() < min_inliers:
+        m = np.einsum("ek,eki->ei", w, d) / n[:, None]
+        C = np.einsum("ek,ekij->eij", w, dd) - n[:, None, None] * m[:, :, None] * m[:, None, :]  # scatter
+        theta = 0.5 * np.arctan2(2.0 * C[:, 0, 1], C[:, 0, 0] - C[:, 1, 1])  # the principal axis
+        u = np.cos(theta[:, None] - (0.0, 0.5 * math.pi))  # (cos, sin)
+        res = np.einsum("eki,ei->ek", d - m[:, None, :], u[:, ::-1] * (-1.0, 1.0))  # along the normal
+        sigma = np.sqrt((w * res * res).sum(axis=1) / n)
+        kept, keep = keep, valid & (np.abs(res) < np.maximum(1.0, 2.5 * sigma)[:, None])
+        if k < 2 and np.array_equal(keep, kept):
+            break  # the same points again: the same fit
+    w = keep.astype(np.float64)
+    n = w.sum(axis=1)
+    if (n / valid.sum(axis=1)).min() < min_inliers or n.min() == 0:
         return None
-    return pts[keep].mean(axis=0), d
+    return pts[:, 0, :] + np.einsum("ek,eki->ei", w, d) / n[:, None], u
+
+
+def _median(x: np.ndarray) -> float:
+    """np.median of a 1-D array, without its overhead (it is asked for twice a frame)."""
+    s = np.sort(x)
+    return 0.5 * float(s[(len(s) - 1) // 2] + s[len(s) // 2])
 
 
 def _intersect(p1: np.ndarray, d1: np.ndarray, p2: np.ndarray, d2: np.ndarray) -> np.ndarray | None:
-    A = np.column_stack([d1, -d2])
-    if abs(np.linalg.det(A)) < 0.3:  # the two edges within ~17 deg of parallel: no sharp intersection
+    det = float(d2[0] * d1[1] - d1[0] * d2[1])  # of [d1, -d2]
+    if abs(det) < 0.3:  # the two edges within ~17 deg of parallel: no sharp intersection
         return None
-    t = np.linalg.solve(A, p2 - p1)
-    return p1 + t[0] * d1
+    rx, ry = p2 - p1
+    return p1 + float(d2[0] * ry - d2[1] * rx) / det * d1
 
 
 def measure_corner(img: np.ndarray, predicted: np.ndarray, wall_dir: np.ndarray, vertical_dir: np.ndarray,
@@ -144,40 +165,46 @@ def measure_corner(img: np.ndarray, predicted: np.ndarray, wall_dir: np.ndarray,
     length is searched along the given directions at once, at half the cost.
     """
     predicted = np.asarray(predicted, dtype=np.float64)
-    lines = []
-    found_signs = []
-    for d, sign in ((wall_dir, signs[0]), (vertical_dir, signs[1])):
-        d = np.asarray(d, dtype=np.float64)
-        d = d / np.linalg.norm(d)
-        start, fit, sgn = predicted, None, sign
-        # near_first: the edge's near end first, whose offset from the prediction the search covers even
-        # where the direction is a few degrees off (a vertical edge's slant is not known at first), then
-        # its whole length from where that put the edge and along the direction it gave
-        for length in (min(length_px, _NEAR_PX), length_px) if near_first else (length_px,):
-            pts, step, sgn = _edge_points(img, start, d, length, int(search_px), sgn)
-            if len(pts) < min(min_points, length - 3) or float(np.median(step)) < min_step:
-                return None
-            fit = _fit_line(pts, min_inliers)
-            if fit is None:
-                return None
-            p, u = fit
-            d = u if u @ d > 0 else -u
-            start = p + ((predicted - p) @ d) * d  # the prediction moved onto the line
-        lines.append((fit[0], d))
-        found_signs.append(sgn)
-    corner = _intersect(*lines[0], *lines[1])
+    dirs = np.array([wall_dir, vertical_dir], dtype=np.float64)
+    dirs /= np.linalg.norm(dirs, axis=1)[:, None]
+    starts = np.array([predicted, predicted])
+    found = np.array(signs, dtype=np.float64)
+    # near_first: the edges' near ends first, whose offset from the prediction the search covers even
+    # where the direction is a few degrees off (a vertical edge's slant is not known at first), then
+    # their whole length from where that put each edge and along the direction it gave
+    for length in (min(length_px, _NEAR_PX), length_px) if near_first else (length_px,):
+        edges = _edge_points(img, starts, dirs, length, int(search_px), found)
+        if edges is None:
+            return None
+        pts, step, valid, found = edges
+        if valid.sum(axis=1).min() < min(min_points, length - 3):
+            return None
+        if min(_median(b[v]) for b, v in zip(step, valid)) < min_step:
+            return None
+        fit = _fit_lines(pts, valid, min_inliers)
+        if fit is None:
+            return None
+        centre, u = fit
+        dirs = np.where(((u * dirs).sum(axis=1) > 0)[:, None], u, -u)
+        starts = centre + ((predicted - centre) * dirs).sum(axis=1)[:, None] * dirs  # the prediction moved onto the line
+    corner = _intersect(centre[0], dirs[0], centre[1], dirs[1])
     if corner is None or math.hypot(*(corner - predicted)) > search_px:
         return None
-    return CornerMeasurement(corner=corner, wall_dir=lines[0][1], vertical_dir=lines[1][1],
-                             signs=(found_signs[0], found_signs[1]))
+    return CornerMeasurement(corner=corner, wall_dir=dirs[0], vertical_dir=dirs[1],
+                             signs=(float(found[0]), float(found[1])))
 
 
 def ground_jacobian(H: np.ndarray, pixel: np.ndarray) -> np.ndarray:
     """d(ground)/d(pixel) (2x2, metres per px) of the homography ``H`` at ``pixel``."""
-    x, y = float(pixel[0]), float(pixel[1])
-    pt = np.array([[x, y]])
-    q = ((pt @ H[:2, :2].T + H[:2, 2]) / (pt @ H[2, :2] + H[2, 2])[:, None])[0]  # as stabilize._proj does it
-    return (H[:2, :2] - np.outer(q, H[2, :2])) / (H[2, 0] * x + H[2, 1] * y + H[2, 2])
+    return np.array(jacobian_entries(H, float(pixel[0]), float(pixel[1]))).reshape(2, 2)
+
+
+def jacobian_entries(H: np.ndarray, x: float, y: float) -> tuple[float, float, float, float]:
+    """`ground_jacobian` row by row as plain floats (the stabiliser asks for it several times a frame)."""
+    (h00, h01, h02), (h10, h11, h12), (h20, h21, h22) = H.tolist()
+    w = h20 * x + h21 * y + h22
+    qx, qy = (h00 * x + h01 * y + h02) / w, (h10 * x + h11 * y + h12) / w
+    return (h00 - qx * h20) / w, (h01 - qx * h21) / w, (h10 - qy * h20) / w, (h11 - qy * h21) / w
 
 
 class AnchorFilter:

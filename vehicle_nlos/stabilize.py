@@ -166,7 +166,7 @@ import cv2
 import numpy as np
 
 from vehicle_nlos import msgs
-from vehicle_nlos.corner_anchor import AnchorFilter, ground_jacobian, measure_corner
+from vehicle_nlos.corner_anchor import AnchorFilter, ground_jacobian, jacobian_entries, measure_corner
 from vehicle_nlos.errors import GeometryError, ParameterError
 
 StabState = msgs.StabState
@@ -363,9 +363,18 @@ def _sharpness(img: np.ndarray) -> np.ndarray:
 
 
 def _local_scale(H: np.ndarray, pt: np.ndarray) -> tuple[float, float]:
-    """Singular values of the Jacobian of H at pt (local stretch of the map)."""
-    s = np.linalg.svd(ground_jacobian(H, pt), compute_uv=False)
-    return float(s[0]), float(s[1])
+    """Singular values of the Jacobian of H at pt (local stretch of the map), larger first."""
+    a, b, c, d = jacobian_entries(H, float(pt[0]), float(pt[1]))
+    q = a * a + b * b + c * c + d * d
+    det = abs(a * d - b * c)
+    s1 = math.sqrt(0.5 * (q + math.sqrt(max(q * q - 4.0 * det * det, 0.0))))
+    return s1, (det / s1 if s1 > 0 else 0.0)
+
+
+def _area_scale(H: np.ndarray, pt: np.ndarray) -> float:
+    """Geometric mean of `_local_scale` (metres per px, when H maps to the ground)."""
+    a, b, c, d = jacobian_entries(H, float(pt[0]), float(pt[1]))
+    return math.sqrt(abs(a * d - b * c))
 
 
 class Stabilizer:
@@ -891,7 +900,7 @@ class Stabilizer:
             jump = float(np.hypot(*(corner - self._last_corner)))
             if jump > cfg.max_jump * self.shape[1] * n:
                 return f"implausible jump of the corner ({jump:.0f} px)"
-            scale = math.sqrt(np.prod(_local_scale(H, corner)))
+            scale = _area_scale(H, corner)
             step = abs(math.log(scale / self._last_scale))
             if step > math.log1p(cfg.max_scale_step) * n:
                 return f"implausible scale change ({math.expm1(step) * 100:.0f}%)"
@@ -902,7 +911,7 @@ class Stabilizer:
         c = np.linalg.solve(H, [0.0, 0.0, 1.0])
         corner = c[:2] / c[2]
         self._last_corner = corner
-        self._last_scale = math.sqrt(np.prod(_local_scale(H, corner)))
+        self._last_scale = _area_scale(H, corner)
 
     def _corner_tuple(self, H: np.ndarray) -> tuple[float, float]:
         c = np.linalg.solve(H, [0.0, 0.0, 1.0])
@@ -914,7 +923,7 @@ class Stabilizer:
         r = _proj(G, src[inl]) - dst[inl]
         rms_px = float(np.sqrt(np.mean(np.sum(r * r, axis=1)))) / self.cfg.scale
         corner = self._last_corner
-        m_per_px = math.sqrt(np.prod(_local_scale(H, corner)))
+        m_per_px = _area_scale(H, corner)
         return msgs.StabQuality(state=StabState.TRACKING, features=n_feat, inliers=k, inlier_ratio=k / n_feat,
                                 reproj_px=rms_px, reproj_cm=rms_px * m_per_px * 100.0,
                                 corner_px=(float(corner[0]), float(corner[1])))
