@@ -9,8 +9,10 @@ graph on it meanwhile: two cores instead of one. A thread cannot do this: the tr
 between its OpenCV calls, and the GIL serialised it with the rest of the graph (measured: no gain).
 
 The results are the in-process ones, bit for bit (tested): the child runs the same `Stabilizer`
-on the same frames in the same order, with its `maintain` right after each `update` (which is
-what `update` would do first otherwise), and the same `compute_maps` of a sampler made alike;
+on the same frames in the same order, with its `maintain` after each reply is sent (before the
+next `update`, which would do it first otherwise; after the reply, the keyframe upkeep overlaps
+the caller's work on that frame instead of delaying it), and the same `compute_maps` of a
+sampler made alike;
 a homography equal to the previous one sends no maps (the caller's sampler has them and goes on
 to its still-camera path, as in-process).
 
@@ -228,7 +230,6 @@ class _Child:
             r = self.tracker.update(frame, dropped=dropped)
         else:
             r = self.tracker.skip(reason)
-        self.tracker.maintain()
         if not r.valid or self.sampler is None or (self.last_H is not None and np.array_equal(r.H, self.last_H)):
             return r, None
         self.last_H = r.H
@@ -249,11 +250,20 @@ def _serve(conn: Connection, fd: int) -> None:
         conn.send(("error", traceback.format_exc()))
         return
     conn.send(("ready", None))
+    failed = ""  # the keyframe upkeep's traceback: the next command is answered with it
     while (cmd := conn.recv()) is not None:
+        if failed:
+            conn.send(("error", failed))
+            continue
         try:
             conn.send(("ok", child.answer(*cmd)))
         except Exception:
             conn.send(("error", traceback.format_exc()))
+            continue
+        try:
+            child.tracker.maintain()  # after the reply: a new keyframe (~3 ms) is not on the frame's path to CAN
+        except Exception:
+            failed = traceback.format_exc()
 
 
 def main(argv: list[str]) -> int:
