@@ -431,7 +431,9 @@ class Stabilizer:
         self._dup_run = 0
         self._sharp_ref: np.ndarray | None = None  # running (x, y) sharpness of accepted frames
         self._last_quality = msgs.StabQuality()
-        self._upkeep: tuple | None = None  # (G, H, image, half image, inlier positions) of a frame not yet maintained
+        # (G, H, image, half image, inlier positions, full-resolution frame to measure the corner on or None)
+        # of the last tracked frame, not yet maintained
+        self._upkeep: tuple | None = None
         self._anchor = AnchorFilter(cfg.anchor_drift_m, cfg.anchor_drift_px, cfg.anchor_noise_px, cfg.anchor_bias_px)
         self._anchor_hops = 0  # keyframes made since the one whose measurements last updated the filter
         self._anchor_obs: list[np.ndarray] = []  # ground positions of the corner measured since the last keyframe
@@ -504,23 +506,25 @@ class Stabilizer:
         self._last_quality = quality
         self._kf.pts = np.ascontiguousarray((src[inl] if keep is None else self._kf.pts[keep]).reshape(-1, 1, 2),
                                             dtype=np.float32)
-        self._upkeep = (G, H, img, small, dst[inl])
-        if cfg.corner_anchor and cfg.coarse_skip_max_px <= self._motion_px < math.inf:
-            self._measure_anchor(gray, H)
+        measure = cfg.corner_anchor and cfg.coarse_skip_max_px <= self._motion_px < math.inf
+        self._upkeep = (G, H, img, small, dst[inl], gray if measure else None)
         return StabResult(H.copy(), quality, True)
 
     def maintain(self) -> None:
-        """The keyframe upkeep of the last tracked frame: top its features up, or make a new keyframe.
+        """The keyframe upkeep of the last tracked frame: the corner measured on it (`corner_anchor`,
+        while the image moves), its features topped up, or a new keyframe.
 
         The next frame needs it, the last frame's result does not, so a caller with a deadline runs
         it after using that result (the stabiliser node: `Node.defer`, after the ground patch's
-        chain to the CAN alert has run; a new keyframe is ~3 ms at 960x540).
+        chain to the CAN alert has run; a new keyframe is ~3 ms at 960x540, a corner ~0.5 ms).
         `update` and `skip` run it first if the caller did not: the results are the same either way.
         """
         if self._upkeep is None:
             return
-        G, H, img, small, inlier_dst = self._upkeep
+        G, H, img, small, inlier_dst, gray = self._upkeep
         self._upkeep = None
+        if gray is not None:
+            self._measure_anchor(gray, H)
         if len(self._kf.pts) < self.cfg.kf_min_fraction * self._kf.n0:
             self._replenish(G, H)
         if self._needs_keyframe(G):
