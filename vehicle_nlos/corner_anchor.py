@@ -29,9 +29,10 @@ Accuracy on the sim's drives (the true homography plus 1.5 px of prediction
 error): the edges are rendered without anti-aliasing, so a near-vertical edge
 is quantised to the pixel grid; the intersection is within 0.2-0.3 px rms of
 the true corner on every moving drive, with a constant offset of 0.05-0.1 px
-(0.5 px on the heavily compressed parked one). About 1 ms a frame on this
-machine (two edges of 60 points; twice that after a miss, when each edge's near
-end is fitted first). The error changes
+(0.5 px on the heavily compressed parked one). Both edges are measured in one
+pass (one remap, one batched line fit from the points' moments): ~0.4 ms a call
+on its own, ~0.7 ms inside the stabiliser's loop (colder caches), twice that after
+a miss, when each edge's near end is fitted first. The error changes
 from frame to frame as the corner moves, so `stabilize` averages a keyframe's
 measurements and `AnchorFilter` carries the constant part as a state.
 

@@ -71,8 +71,8 @@ and by ``tests/test_stabilize.py`` on exact synthetic warps):
   filter weighs them with the homography's Jacobian there. Measured over the 8
   moving drives x 6 start frames (0, 7, ... 35): corner median / p95 0.59 / 2.38
   -> 0.41 / 1.73 px, ground 1.69 -> 1.25 cm; ``moving_fast_approach`` 1.72 ->
-  0.89 px median, ``moving_vibration_empty`` p95 3.8 -> 2.0 px. It costs ~1 ms a
-  moving frame. A measured wall base that does not run along the ground's -Y axis
+  0.89 px median, ``moving_vibration_empty`` p95 3.8 -> 2.0 px. It costs ~0.7 ms a
+  moving frame, in `maintain` (off the frame's path to CAN). A measured wall base that does not run along the ground's -Y axis
   (``anchor_max_wall_deg``) is dropped, and the filter refuses a keyframe whose
   corner is 3.7 sigma from its own: on ``tests/test_stabilize.py``'s synthetic
   scene, whose textured wall is as bright as the floor, the search locks onto a
