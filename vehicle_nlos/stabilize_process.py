@@ -40,6 +40,7 @@ from collections import deque
 from dataclasses import dataclass
 from multiprocessing.connection import Connection
 
+import cv2
 import numpy as np
 
 from vehicle_nlos.geometry import GroundSampler, PixelMaps
@@ -267,7 +268,12 @@ def _serve(conn: Connection, fd: int) -> None:
 
 
 def main(argv: list[str]) -> int:
-    """Child entry point: ``python -m vehicle_nlos.stabilize_process SOCKET_FD RING_FD``."""
+    """Child entry point: ``python -m vehicle_nlos.stabilize_process SOCKET_FD RING_FD``.
+
+    OpenCV runs on one thread here: this process is one of the two cores the replay pipelines
+    over, and OpenCV's pool could only take the other from the caller's work (measured on the
+    960x540 bench drive: 12% less CPU in this process, replay 9-23% faster, latency unchanged)."""
+    cv2.setNumThreads(1)
     try:
         _serve(Connection(int(argv[0])), int(argv[1]))
     except (EOFError, BrokenPipeError, KeyboardInterrupt):
