@@ -94,6 +94,22 @@ def test_a_person_stepping_out_past_the_edge_is_refused_or_bounded():
         assert dark is None or np.hypot(*(dark.corner - (c + (1.0, -1.0)))) <= 4.0
 
 
+def test_an_edge_that_runs_out_of_the_frame_is_fitted_on_the_part_in_view():
+    """The wall base leaves the image 35-45 px from the corner: only its points in view may count
+    (the samples beyond the border read as black: fitted, they pull the line off by pixels)."""
+    rng = np.random.default_rng(4)
+    errors = []
+    for _ in range(6):
+        c = np.array([38.0, 90.0]) + rng.uniform(-1, 1, 2)
+        m = measure(corner_image(c, rng), c + rng.uniform(-1.5, 1.5, 2))
+        assert m is not None
+        errors.append(np.hypot(*(m.corner - c)))
+        assert abs(math.atan2(m.wall_dir[1], m.wall_dir[0]) - math.atan2(WALL_DIR[1], WALL_DIR[0])) < math.radians(1)
+    assert max(errors) < 0.2
+    # with under 3 of the wall base's points in view there is nothing to fit
+    assert measure(corner_image(np.array([8.0, 90.0]), rng), np.array([8.0, 90.0])) is None
+
+
 def test_ground_jacobian_is_the_derivative_of_the_homography():
     Hm = np.array([[0.02, -0.003, -4.0], [0.001, 0.05, -9.0], [1e-4, 2e-3, 1.0]])
     p = np.array([300.0, 200.0])
