@@ -70,9 +70,12 @@ and by ``tests/test_stabilize.py`` on exact synthetic warps):
   first, distant measurements make it (a pixel is ~70 cm of depth at 20 m): the
   filter weighs them with the homography's Jacobian there. Measured over the 8
   moving drives x 6 start frames (0, 7, ... 35): corner median / p95 0.59 / 2.38
-  -> 0.41 / 1.73 px, ground 1.69 -> 1.25 cm; ``moving_fast_approach`` 1.72 ->
-  0.89 px median, ``moving_vibration_empty`` p95 3.8 -> 2.0 px. It costs ~0.7 ms a
-  moving frame, in `maintain` (off the frame's path to CAN). A measured wall base that does not run along the ground's -Y axis
+  -> 0.37 / 1.41 px, ground 1.69 -> 1.31 cm (from starts 2, 9, ... 37, a second
+  sample: 0.39 / 1.56 px, 1.38 cm). The filter's noise figures are within what was
+  measured: 0.2 px a measurement (0.2-0.3 px rms against the truth) and 0.065 px
+  of depth drift a keyframe (~0.1 px); the first choice, 0.3 and 0.05, gave 0.41 /
+  1.73 px, 1.25 cm and 0.41 / 1.72 px, 1.38 cm on the two samples. It costs ~0.7 ms
+  a moving frame, in `maintain` (off the frame's path to CAN). A measured wall base that does not run along the ground's -Y axis
   (``anchor_max_wall_deg``) is dropped, and the filter refuses a keyframe whose
   corner is 3.7 sigma from its own: on ``tests/test_stabilize.py``'s synthetic
   scene, whose textured wall is as bright as the floor, the search locks onto a
@@ -224,8 +227,8 @@ class StabConfig:
     anchor_length_px: float = 60.0  # length of each edge used (full-res px)
     anchor_max_wall_deg: float = 5.0  # the fitted wall base must run within this of the ground's -Y axis
     anchor_drift_m: float = 0.003  # the keyframe chain's random step per keyframe: on the ground (m) ...
-    anchor_drift_px: float = 0.05  # ... plus at the corner's pixel (px: the depth of a distant corner), for the filter
-    anchor_noise_px: float = 0.3  # error of one corner measurement (px): edges quantised to the pixel grid
+    anchor_drift_px: float = 0.065  # ... plus at the corner's pixel (px: the depth of a distant corner), for the filter
+    anchor_noise_px: float = 0.2  # error of one corner measurement (px): edges quantised to the pixel grid
     anchor_bias_px: float = 0.1  # ... and its constant part, which averaging over frames does not remove (px)
     anchor_min_samples: int = 3  # corner measurements a keyframe's frames need before it is corrected
 

@@ -48,15 +48,17 @@ stabilizer:
     corner_anchor: true     # while the image moves, measure the corner pixel on the wall base and the vertical
                             # edge; each new keyframe is shifted on the ground by a Kalman filter's estimate of
                             # the chain's offset from it (8 moving drives x 6 starts: corner median / p95
-                            # 0.59 / 2.38 -> 0.41 / 1.73 px, ground 1.69 -> 1.25 cm; parked: never engaged)
+                            # 0.59 / 2.38 -> 0.37 / 1.41 px, ground 1.69 -> 1.31 cm; parked: never engaged)
     anchor_search_px: 4     # edges searched +-4 px around the predicted corner ...
     anchor_acquire_px: 12   # ... +-12 px until the corner is first found (the drive's calibration error)
     anchor_length_px: 60.0  # px of each edge fitted, from the corner
     anchor_max_wall_deg: 5.0 # a fitted wall base must run within 5 deg of the ground's -Y axis (the visible face)
     anchor_drift_m: 0.003   # filter model: the chain's random step per keyframe, 3 mm on the ground ...
-    anchor_drift_px: 0.05   # ... plus 0.05 px at the corner (measured on the sim drives: 3-8 mm across the
+    anchor_drift_px: 0.065  # ... plus 0.065 px at the corner (measured on the sim drives: 3-8 mm across the
                             # view, 0.1 px along a distant corner's depth)
-    anchor_noise_px: 0.3    # one corner measurement's error (sim: 0.2-0.3 px rms; its edges are not anti-aliased)
+    anchor_noise_px: 0.2    # one corner measurement's error (sim: 0.2-0.3 px rms; its edges are not anti-aliased)
+                            # (0.05 / 0.3, the first choice, gave corner p95 1.73 / 1.72 px on two samples of
+                            # start frames, against 1.41 / 1.56 px; ground 1.25 / 1.38 cm against 1.31 / 1.38)
     anchor_bias_px: 0.1     # ... of which this much is a constant offset that averaging does not remove
     anchor_min_samples: 3   # a keyframe is re-anchored once its frames gave 3 corner measurements
     # --- where features may be (points off the ground plane break a homography) ---
