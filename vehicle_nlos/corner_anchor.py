@@ -187,7 +187,7 @@ def measure_corner(img: np.ndarray, predicted: np.ndarray, wall_dir: np.ndarray,
             return None
         centre, u = fit
         dirs = np.where(((u * dirs).sum(axis=1) > 0)[:, None], u, -u)
-        starts = centre + ((predicted - centre) * dirs).sum(axis=1)[:, None] * dirs  # the prediction moved onto the line
+        starts = centre + ((predicted - centre) * dirs).sum(axis=1)[:, None] * dirs  # the prediction, onto each line
     corner = _intersect(centre[0], dirs[0], centre[1], dirs[1])
     if corner is None or math.hypot(*(corner - predicted)) > search_px:
         return None

@@ -75,9 +75,10 @@ and by ``tests/test_stabilize.py`` on exact synthetic warps):
   measured: 0.2 px a measurement (0.2-0.3 px rms against the truth) and 0.065 px
   of depth drift a keyframe (~0.1 px); the first choice, 0.3 and 0.05, gave 0.41 /
   1.73 px, 1.25 cm and 0.41 / 1.72 px, 1.38 cm on the two samples. It costs ~0.7 ms
-  a moving frame, in `maintain` (off the frame's path to CAN). A measured wall base that does not run along the ground's -Y axis
-  (``anchor_max_wall_deg``) is dropped, and the filter refuses a keyframe whose
-  corner is 3.7 sigma from its own: on ``tests/test_stabilize.py``'s synthetic
+  a moving frame, in `maintain` (off the frame's path to CAN). A measured wall base
+  that does not run along the ground's -Y axis (``anchor_max_wall_deg``) is
+  dropped, and the filter refuses a keyframe whose corner is 3.7 sigma from its
+  own: on ``tests/test_stabilize.py``'s synthetic
   scene, whose textured wall is as bright as the floor, the search locks onto a
   point 2.4 m off, and the output stays exactly the unanchored one (2.7 px off
   before those checks). A parked car never engages it (its image does not move): those
