@@ -54,14 +54,23 @@ def measure(img, predicted, **kw):
                           length_px=60, **kw)
 
 
-def test_the_corner_is_found_to_a_tenth_of_a_pixel_from_a_prediction_off_by_pixels():
-    rng = np.random.default_rng(1)
-    errors = []
-    for _ in range(12):
-        c = np.array([180.0, 90.0]) + rng.uniform(-1, 1, 2)
-        m = measure(corner_image(c, rng), c + rng.uniform(-2.5, 2.5, 2))
+def measured(centre, n: int, miss_px: float, seed: int) -> list:
+    """``n`` corners within 1 px of ``centre``, each measured from a prediction up to ``miss_px`` off:
+    (measurement, true corner) pairs; every one must be found."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(n):
+        c = np.asarray(centre, dtype=np.float64) + rng.uniform(-1, 1, 2)
+        m = measure(corner_image(c, rng), c + rng.uniform(-miss_px, miss_px, 2))
         assert m is not None
-        errors.append(np.hypot(*(m.corner - c)))
+        out.append((m, c))
+    return out
+
+
+def test_the_corner_is_found_to_a_tenth_of_a_pixel_from_a_prediction_off_by_pixels():
+    found = measured((180.0, 90.0), 12, 2.5, seed=1)
+    errors = [np.hypot(*(m.corner - c)) for m, c in found]
+    for m, _ in found:
         assert m.signs == (1.0, -1.0)  # the wall is brighter than the floor below it and the street beside it
         assert abs(math.atan2(m.vertical_dir[0], -m.vertical_dir[1]) - SLANT) < math.radians(1)
     assert np.median(errors) < 0.1 and max(errors) < 0.2
@@ -97,17 +106,13 @@ def test_a_person_stepping_out_past_the_edge_is_refused_or_bounded():
 def test_an_edge_that_runs_out_of_the_frame_is_fitted_on_the_part_in_view():
     """The wall base leaves the image 35-45 px from the corner: only its points in view may count
     (the samples beyond the border read as black: fitted, they pull the line off by pixels)."""
-    rng = np.random.default_rng(4)
-    errors = []
-    for _ in range(6):
-        c = np.array([38.0, 90.0]) + rng.uniform(-1, 1, 2)
-        m = measure(corner_image(c, rng), c + rng.uniform(-1.5, 1.5, 2))
-        assert m is not None
-        errors.append(np.hypot(*(m.corner - c)))
+    found = measured((38.0, 90.0), 6, 1.5, seed=4)
+    assert max(np.hypot(*(m.corner - c)) for m, c in found) < 0.2
+    for m, _ in found:
         assert abs(math.atan2(m.wall_dir[1], m.wall_dir[0]) - math.atan2(WALL_DIR[1], WALL_DIR[0])) < math.radians(1)
-    assert max(errors) < 0.2
     # with under 3 of the wall base's points in view there is nothing to fit
-    assert measure(corner_image(np.array([8.0, 90.0]), rng), np.array([8.0, 90.0])) is None
+    c = np.array([8.0, 90.0])
+    assert measure(corner_image(c, np.random.default_rng(5)), c) is None
 
 
 def test_ground_jacobian_is_the_derivative_of_the_homography():
