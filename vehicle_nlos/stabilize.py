@@ -622,17 +622,18 @@ class Stabilizer:
         cfg = self.cfg
         ph, pw = shape
         step = 4
-        vs = np.arange(step / 2, ph, step)
+        vs = np.arange(step / 2, ph, step)[:, None]  # the grid's rows and columns, broadcast against each other
         us = np.arange(step / 2, pw, step)
-        uu, vv = np.meshgrid(us, vs)
-        g = Hp @ np.stack([uu.ravel(), vv.ravel(), np.ones(uu.size)])
-        front = g[2] * self._front_sign > 1e-12
-        wz = np.where(front, g[2], 1.0)
-        X, Y = g[0] / wz, g[1] / wz
-        ok = front & ~((X < 0) & (Y < 0)) & (np.hypot(X, Y) < cfg.max_range_m)
-        ok &= vv.ravel() < ph * (1.0 - cfg.mask_bottom_px / self.shape[0])
+        (a, b, c), (d, e, f), (g, h, i) = Hp.tolist()
+        wz = g * us + (h * vs + i)
+        front = wz * self._front_sign > 1e-12
+        wz[~front] = 1.0
+        X = (a * us + (b * vs + c)) / wz
+        Y = (d * us + (e * vs + f)) / wz
+        ok = front & ~((X < 0) & (Y < 0)) & (X * X + Y * Y < cfg.max_range_m ** 2)
+        ok &= vs < ph * (1.0 - cfg.mask_bottom_px / self.shape[0])
         r = max(1, math.ceil(self._margin() * pw / self._pshape[1] / step))  # the margin, in grid steps
-        coarse = cv2.erode(ok.reshape(uu.shape).astype(np.uint8), np.ones((2 * r + 1, 2 * r + 1), np.uint8))
+        coarse = cv2.erode(ok.astype(np.uint8), np.ones((2 * r + 1, 2 * r + 1), np.uint8))
         return cv2.resize(coarse, (pw, ph), interpolation=cv2.INTER_NEAREST)
 
     def _margin(self) -> float:
