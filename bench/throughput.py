@@ -5,7 +5,10 @@ One run, on the same drive per image size (960x540 and 1280x720 by default):
 1. decode-only frames/s: the drive's video read through `vehicle_nlos.camera`
    (mono8), no graph: the ceiling for replay speed;
 2. full replay frames/s: `vehicle_nlos.replay.replay` of the same drive
-   (launch/replay.launch.yaml on the DeterministicExecutor), the ratio to (1),
+   (launch/replay.launch.yaml on the DeterministicExecutor), the ratio to (1)
+   (each decode run is paired with the replay run right after it; the median of
+   the pairs' ratios is the figure, since the machine's speed can change between
+   runs and the best of each can come from different phases),
    the per-node processing time in ms/frame (the executor's monitor;
    camera_ingest's is the decode its read-ahead thread did not hide, the
    remainder is the executor's own; the stabiliser's is what it did not
@@ -556,11 +559,13 @@ class SizeFigures:
     decode_fps: float
     replay_fps: float
     peak_rss_mb: float
+    paired_ratios: tuple[float, ...]  # replay / decode-only of each decode run and the replay run right after it
     latency: LatencyFigures | None = None
 
     @property
     def ratio(self) -> float:
-        return self.replay_fps / self.decode_fps
+        """The median paired ratio: the machine's speed can change between a best decode and a best replay."""
+        return float(np.median(self.paired_ratios))
 
 
 def print_summary(rows: list[SizeFigures], memory_line: str | None) -> None:
@@ -601,21 +606,24 @@ def main() -> int:
           f"natively per size, ping-pong to {DRIVE_S:.0f} s; cache {cache_dir()}; "
           f"OPENBLAS_NUM_THREADS={os.environ.get('OPENBLAS_NUM_THREADS', 'unset')}")
     print(f"figures are noisy (2 shared cores): decode and replay are the best of {args.repeat} runs, per-node times\n"
-          "those of the best replay; the ratios from this one run are what the targets compare\n")
+          "those of the best replay; the ratio is the median over the runs of each decode run and the replay\n"
+          "run right after it (the machine's speed can change between runs); the targets compare these\n")
     drives = {s: bench_drive(*s) for s in sizes}
     verdicts: list[tuple[str, bool]] = []
     rows: list[SizeFigures] = []
     for (w, h), drive_yaml in drives.items():
-        dec_fps, dec_cpu_fps, n = max(decode_only(drive_yaml) for _ in range(args.repeat))
-        rep = max((full_replay(drive_yaml, args.launch) for _ in range(args.repeat)), key=lambda r: r.fps)
-        row = SizeFigures(f"{w}x{h}", dec_fps, rep.fps, rep.peak_rss_mb)
+        pairs = [(decode_only(drive_yaml), full_replay(drive_yaml, args.launch)) for _ in range(args.repeat)]
+        dec_fps, dec_cpu_fps, n = max(d for d, _ in pairs)
+        rep = max((r for _, r in pairs), key=lambda r: r.fps)
+        row = SizeFigures(f"{w}x{h}", dec_fps, rep.fps, rep.peak_rss_mb, tuple(r.fps / d[0] for d, r in pairs))
         rows.append(row)
         cpu_ratio = rep.cpu_fps / dec_cpu_fps
         print(f"== {w}x{h}, {n} frames ({n / 30:.0f} s of drive), {drive_yaml.parent}")
         print(f"  decode only (camera source, mono8): {dec_fps:7.1f} frames/s   ({dec_cpu_fps:6.1f} per CPU-s)")
         print(f"  full replay:                        {rep.fps:7.1f} frames/s   ({rep.cpu_fps:6.1f} per CPU-s)"
               f" = {rep.fps / 30:.1f}x real time")
-        print(f"  full replay / decode-only:          {row.ratio:7.2f}            ({cpu_ratio:6.2f} in CPU time)")
+        print(f"  full replay / decode-only:          {row.ratio:7.2f}            ({cpu_ratio:6.2f} in CPU time;"
+              f" median of the runs paired, {', '.join(f'{x:.2f}' for x in row.paired_ratios)})")
         if not args.skip_blas_check:
             one = replay_fps_single_blas_thread(drive_yaml, args.launch)
             print(f"  full replay, OPENBLAS_NUM_THREADS=1:  {one:7.1f} frames/s   (= {one / rep.fps:.2f} x the "
