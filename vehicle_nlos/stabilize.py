@@ -128,9 +128,15 @@ and by ``tests/test_stabilize.py`` on exact synthetic warps):
   a ``grid`` so they cover the image.
 - **Robust estimate.** ``cv2.findHomography`` composed onto the keyframe's
   homography: ``H_t = H_key @ inv(G)``, ``G`` mapping keyframe to frame pixels.
-- **Downscaling.** Tracking can run on an image downscaled by ``scale``; homographies
-  are converted back exactly (pixel centres: ``x' = s (x + 0.5) - 0.5``), so every
-  output is in full-resolution pixels.
+- **Downscaling.** Tracking can run on an image downscaled by ``scale``, and at most
+  ``max_width`` (640) px wide; homographies are converted back exactly (pixel
+  centres: ``x' = s (x + 0.5) - 0.5``), so every output is in full-resolution
+  pixels. The sim's moving drives rendered natively at 960x540 (8 drives x 6
+  starts) tracked better downscaled: corner median / p95 0.37 / 1.60 px, ground
+  1.03 cm at full size, 0.34 / 1.31 px, 0.79 cm at 640 px wide, 0.33 / 1.15 px,
+  0.70 cm at 480; while the committed 640x360 drives track best at full size
+  (0.75, i.e. 480 px: 0.40 / 1.48 px, 1.45 cm against 0.37 / 1.41 px, 1.31 cm).
+  640 px is the width measured to be no worse on both.
 - **Failure is detected, not hidden.** A frame is invalid (state LOST) when it is
   black or flat, frozen (more than ``max_duplicate_run`` identical frames in a
   row), blurred (x or y sharpness below ``blur_ratio`` of its running level), has
@@ -182,7 +188,8 @@ _METHODS = {"magsac": cv2.USAC_MAGSAC, "ransac": cv2.RANSAC}
 class StabConfig:
     """Every threshold of the stabiliser (documented again in launch/params/stabilizer.yaml)."""
 
-    scale: float = 1.0  # processing scale (1 = full resolution, 0.5 = half)
+    scale: float = 1.0  # processing scale (1 = full resolution, 0.5 = half) ...
+    max_width: int = 640  # ... and at most this many px wide (0: no limit): 960x540 is tracked at 640x360
     tracker: str = "klt"  # "klt" (pyramidal Lucas-Kanade) or "orb" (descriptor matching)
     method: str = "magsac"  # robust homography estimator: "magsac" or "ransac"
     ransac_thresh_px: float = 1.5  # inlier threshold (MAGSAC: max sigma), processing px
@@ -236,6 +243,9 @@ class StabConfig:
     def __post_init__(self) -> None:
         if not 0.1 <= self.scale <= 1.0:
             raise ParameterError("out of range", key="scale", expected="0.1..1.0")
+        if not (self.max_width == 0 or self.max_width >= 64):
+            raise ParameterError(f"{self.max_width!r} out of range", key="max_width",
+                                 expected="0 (no limit) or >= 64 px")
         if self.tracker not in ("klt", "orb"):
             raise ParameterError(f"unknown tracker {self.tracker!r}", key="tracker", expected="klt or orb")
         if self.method not in _METHODS:
@@ -397,7 +407,8 @@ class Stabilizer:
             raise GeometryError("image_to_ground is singular or not finite")
         self.shape = (int(image_shape[0]), int(image_shape[1]))
         h, w = self.shape
-        self._pshape = (max(8, round(h * cfg.scale)), max(8, round(w * cfg.scale)))
+        self.scale = min(cfg.scale, cfg.max_width / w) if cfg.max_width else cfg.scale  # processing / full px
+        self._pshape = (max(8, round(h * self.scale)), max(8, round(w * self.scale)))
         self._sshape = (self._pshape[0] // 2, self._pshape[1] // 2)  # coarse pass and detection
         self._S = _pixel_scale(self._pshape, self.shape)  # full px -> processing px
         self._Sinv = np.linalg.inv(self._S)
@@ -555,7 +566,7 @@ class Stabilizer:
 
     def _moved_px(self, G: np.ndarray, G_ref: np.ndarray, pts: np.ndarray) -> float:
         """Largest displacement (full-res px) between where G and G_ref put the points."""
-        return float(np.max(np.hypot(*(_proj(G, pts) - _proj(G_ref, pts)).T))) / self.cfg.scale
+        return float(np.max(np.hypot(*(_proj(G, pts) - _proj(G_ref, pts)).T))) / self.scale
 
     def _is_still(self, thumb: np.ndarray) -> bool:
         """The image has moved less than ``static_max_motion_px`` since the last tracked frame.
@@ -930,7 +941,7 @@ class Stabilizer:
         """Inlier RMS reprojection error in full-res px, and in cm on the ground at the corner."""
         k = int(inl.sum())
         r = _proj(G, src[inl]) - dst[inl]
-        rms_px = float(np.sqrt(np.mean(np.sum(r * r, axis=1)))) / self.cfg.scale
+        rms_px = float(np.sqrt(np.mean(np.sum(r * r, axis=1)))) / self.scale
         corner = self._last_corner
         m_per_px = _area_scale(H, corner)
         return msgs.StabQuality(state=StabState.TRACKING, features=n_feat, inliers=k, inlier_ratio=k / n_feat,
