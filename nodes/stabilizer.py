@@ -33,7 +33,7 @@ _R = Region()
 # StabConfig field -> (description, min, max); the values are StabConfig's defaults
 _TRACKING = {
     "scale": ("processing scale of the tracker (1 = full resolution)", 0.1, 1.0),
-    "max_width": ("the tracker's processing image at most this wide (px; 0: no limit)", 0, 100000),
+    "max_width": ("the tracker's image is halved while wider than this (px; 0: no limit)", 0, 100000),
     "tracker": ("klt (pyramidal Lucas-Kanade) or orb (descriptor matching)", None, None),
     "method": ("robust homography estimator: magsac (cv2.USAC_MAGSAC) or ransac", None, None),
     "ransac_thresh_px": ("inlier threshold of the robust estimate (processing px)", 0.1, 20.0),

@@ -393,15 +393,16 @@ def test_dropped_frames_widen_the_allowed_motion(moving):
     assert not r.valid and r.quality.state == msgs.StabState.LOST
 
 
-def test_a_wide_camera_is_tracked_downscaled_to_max_width_and_answers_in_its_own_pixels(moving):
-    """The moving scene upscaled to 960x540 is tracked at 640x360 (``max_width``), and the
-    homographies come back in 960x540 pixels."""
+def test_a_wide_camera_is_tracked_halved_to_max_width_and_answers_in_its_own_pixels(moving):
+    """The moving scene upscaled to 960x540 is tracked at half size (wider than ``max_width``), and
+    the homographies come back in 960x540 pixels."""
     frames, Ht = moving
     up = 1.5
     U = np.array([[1 / up, 0.0, 0.5 / up - 0.5], [0.0, 1 / up, 0.5 / up - 0.5], [0.0, 0.0, 1.0]])  # 960 px -> 640 px
     big = [cv2.resize(f, (int(W * up), int(H * up)), interpolation=cv2.INTER_CUBIC) for f in frames[:40]]
     st = Stabilizer(Ht[0] @ U, big[0].shape)
-    assert st.scale == pytest.approx(1 / up)
+    assert st.scale == 0.5  # 960 > 640: halved once
+    assert Stabilizer(Ht[0] @ U, (1080, 1920)).scale == 0.25
     assert Stabilizer(Ht[0] @ U, big[0].shape, StabConfig(max_width=0)).scale == 1.0
     assert Stabilizer(Ht[0], (H, W)).scale == 1.0  # 640 wide: full resolution
     err = []
@@ -409,7 +410,7 @@ def test_a_wide_camera_is_tracked_downscaled_to_max_width_and_answers_in_its_own
         r = st.update(f)
         assert r.valid
         err.append(np.hypot(*(corner_px(r.H) - corner_px(T @ U))))
-    assert np.median(err) < 0.2 and max(err) < 0.5  # px of the 960x540 frame (measured: 0.03, 0.14)
+    assert np.median(err) < 0.2 and max(err) < 0.5  # px of the 960x540 frame (measured: 0.03, 0.10)
 
 
 def test_bad_input_is_a_clear_error(moving):

@@ -128,15 +128,16 @@ and by ``tests/test_stabilize.py`` on exact synthetic warps):
   a ``grid`` so they cover the image.
 - **Robust estimate.** ``cv2.findHomography`` composed onto the keyframe's
   homography: ``H_t = H_key @ inv(G)``, ``G`` mapping keyframe to frame pixels.
-- **Downscaling.** Tracking can run on an image downscaled by ``scale``, and at most
-  ``max_width`` (640) px wide; homographies are converted back exactly (pixel
-  centres: ``x' = s (x + 0.5) - 0.5``), so every output is in full-resolution
-  pixels. The sim's moving drives rendered natively at 960x540 (8 drives x 6
-  starts) tracked better downscaled: corner median / p95 0.37 / 1.60 px, ground
-  1.03 cm at full size, 0.34 / 1.31 px, 0.79 cm at 640 px wide, 0.33 / 1.15 px,
-  0.70 cm at 480; while the committed 640x360 drives track best at full size
-  (0.75, i.e. 480 px: 0.40 / 1.48 px, 1.45 cm against 0.37 / 1.41 px, 1.31 cm).
-  640 px is the width measured to be no worse on both.
+- **Downscaling.** Tracking can run on an image downscaled by ``scale``, halved
+  again while wider than ``max_width`` (640 px); homographies are converted back
+  exactly (pixel centres: ``x' = s (x + 0.5) - 0.5``), so every output is in
+  full-resolution pixels. The sim's moving drives rendered natively at 960x540
+  (8 drives x 6 starts) track better downscaled: corner median / p95 0.37 / 1.60
+  px, ground 1.03 cm at full size, 0.34 / 1.31 px, 0.79 cm at 640 px wide, 0.33 /
+  1.15 px, 0.70 cm at half size (480); the committed 640x360 drives track best at
+  full size (at 480 px: 0.40 / 1.48 px, 1.45 cm against 0.37 / 1.41 px, 1.31 cm).
+  Halving, not an arbitrary width, because the half image is made anyway and an
+  area resize by a non-integer factor costs more than the smaller image saves.
 - **Failure is detected, not hidden.** A frame is invalid (state LOST) when it is
   black or flat, frozen (more than ``max_duplicate_run`` identical frames in a
   row), blurred (x or y sharpness below ``blur_ratio`` of its running level), has
@@ -189,7 +190,7 @@ class StabConfig:
     """Every threshold of the stabiliser (documented again in launch/params/stabilizer.yaml)."""
 
     scale: float = 1.0  # processing scale (1 = full resolution, 0.5 = half) ...
-    max_width: int = 640  # ... and at most this many px wide (0: no limit): 960x540 is tracked at 640x360
+    max_width: int = 640  # ... halved while wider than this (px; 0: no limit): 960x540 is tracked at 480x270
     tracker: str = "klt"  # "klt" (pyramidal Lucas-Kanade) or "orb" (descriptor matching)
     method: str = "magsac"  # robust homography estimator: "magsac" or "ransac"
     ransac_thresh_px: float = 1.5  # inlier threshold (MAGSAC: max sigma), processing px
@@ -407,7 +408,9 @@ class Stabilizer:
             raise GeometryError("image_to_ground is singular or not finite")
         self.shape = (int(image_shape[0]), int(image_shape[1]))
         h, w = self.shape
-        self.scale = min(cfg.scale, cfg.max_width / w) if cfg.max_width else cfg.scale  # processing / full px
+        self.scale = cfg.scale  # processing px / full px: halved while wider than max_width (the half image is made
+        while cfg.max_width and w * self.scale > cfg.max_width:  # anyway, and an area resize by 2 is exact and fast)
+            self.scale /= 2
         self._pshape = (max(8, round(h * self.scale)), max(8, round(w * self.scale)))
         self._sshape = (self._pshape[0] // 2, self._pshape[1] // 2)  # coarse pass and detection
         self._S = _pixel_scale(self._pshape, self.shape)  # full px -> processing px

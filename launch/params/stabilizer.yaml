@@ -19,8 +19,8 @@ stabilizer:
 
     # --- tracking ---
     scale: 1.0              # full resolution: 0.5 drifts more on the 640x360 moving sim drives (bench/stabilize.py) ...
-    max_width: 640          # ... but at most 640 px wide: the moving scenarios rendered at 960x540 track better
-                            # at 640 (corner p95 1.60 -> 1.31 px, ground 1.03 -> 0.79 cm; 0: no limit)
+    max_width: 640          # ... halved while wider than 640 px: the moving scenarios rendered at 960x540 track
+                            # better at half size (corner p95 1.60 -> 1.15 px, ground 1.03 -> 0.70 cm; 0: no limit)
     tracker: klt            # Lucas-Kanade from the pre-warped keyframe; orb matching measured 5-40x worse
     method: magsac          # cv2.USAC_MAGSAC or ransac: mixed on the sim drives, see stabilize.py
     ransac_thresh_px: 1.5   # inlier threshold (MAGSAC: max sigma), processing px; features are tracked to ~0.3 px
