@@ -534,7 +534,7 @@ class Stabilizer:
 
         The next frame needs it, the last frame's result does not, so a caller with a deadline runs
         it after using that result (the stabiliser node: `Node.defer`, after the ground patch's
-        chain to the CAN alert has run; a new keyframe is ~3 ms at 960x540, a corner ~0.5 ms).
+        chain to the CAN alert has run; a new keyframe is ~3 ms at 960x540, a corner ~0.7 ms).
         `update` and `skip` run it first if the caller did not: the results are the same either way.
         """
         if self._upkeep is None:
@@ -945,8 +945,7 @@ class Stabilizer:
         k = int(inl.sum())
         r = _proj(G, src[inl]) - dst[inl]
         rms_px = float(np.sqrt(np.mean(np.sum(r * r, axis=1)))) / self.scale
-        corner = self._last_corner
-        m_per_px = _area_scale(H, corner)
+        corner, m_per_px = self._last_corner, self._last_scale  # of H: `_accept` has just remembered them
         return msgs.StabQuality(state=StabState.TRACKING, features=n_feat, inliers=k, inlier_ratio=k / n_feat,
                                 reproj_px=rms_px, reproj_cm=rms_px * m_per_px * 100.0,
                                 corner_px=(float(corner[0]), float(corner[1])))
