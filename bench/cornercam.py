@@ -6,7 +6,10 @@ Prints, for 960x540 and 1280x720 frames with the whole observation region
 and as a ratio to a plain ``cv2.warpPerspective`` of the same region onto a
 ground raster with as many cells as the region has pixels (bilinear) -- the
 obvious rectification, which throws no pixel away only if its raster is that
-fine. Parked camera (one homography, cached index maps) and moving camera
+fine. Each size is measured pixel by pixel (the default) and in the pixel
+blocks the stabiliser node's ``sample_max_width: 640`` would sample it in
+(`geometry.block_for`: 2x2 blocks at these sizes; geometry.py "Pixel blocks"
+says what they cost in sensitivity). Parked camera (one homography, cached index maps) and moving camera
 (a new homography every frame) are both measured; a moving camera also
 recomputes the inference's gain every frame (its pixels per psi bin change),
 measured as "inference, new gain". One thread (OpenCV, BLAS) unless
@@ -66,11 +69,11 @@ def median_ms(fn, reps: int) -> float:
 LOW: list[float] = []
 
 
-def bench(w: int, h: int, reps: int) -> None:
+def bench(w: int, h: int, reps: int, block: int) -> None:
     region = g.Region(0.3, 3.0)
     H = camera_H(w, h)
     imgs = frames(w, h)
-    sampler = g.GroundSampler(region, (h, w), H)
+    sampler = g.GroundSampler(region, (h, w), H, block=block)
     bg = GroundBackground()
     inf = CornerInference()
     moving_inf = CornerInference(gain_tolerance=0.0)  # recomputes the gain every frame, as a moving camera does
@@ -116,7 +119,8 @@ def bench(w: int, h: int, reps: int) -> None:
     Hs = [camera_H(w, h, cam=(2.2, -6.0 + 0.002 * k), yaw_deg=-14.0 + 0.01 * k) for k in range(reps)]
     t_move = median_ms(lambda i: sampler.sample(imgs[i % len(imgs)], Hs[i]), reps)
 
-    print(f"{w}x{h}: {n_px} region pixels -> {counts.size} ground cells ({sampler.grid.n_rho} rho x "
+    how = "pixel by pixel" if block == 1 else f"in {block}x{block} blocks (sample_max_width 640)"
+    print(f"{w}x{h} {how}: {n_px} region pixels -> {counts.size} ground cells ({sampler.grid.n_rho} rho x "
           f"{sampler.grid.n_psi} psi), {inf.n_bearings} bearings; gain recomputed "
           f"{inf.gain_updates - updates}x in {reps} steady-state frames")
     print(f"  parked camera  patch {t_patch:6.3f} ms  background {t_bg:6.3f} ms  inference {t_inf:6.3f} ms")
@@ -136,7 +140,8 @@ def main() -> None:
     print(f"corner-camera core, OpenCV one thread, OPENBLAS_NUM_THREADS={os.environ['OPENBLAS_NUM_THREADS']}; "
           "figures are medians over frames on a shared machine (noisy)")
     for w, h in ((960, 540), (1280, 720)):
-        bench(w, h, args.frames)
+        for block in sorted({1, g.block_for(w, 640)}):
+            bench(w, h, args.frames, block)
 
 
 if __name__ == "__main__":

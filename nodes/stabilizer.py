@@ -22,7 +22,7 @@ import numpy as np
 from vehicle_nlos import drive as drive_format
 from vehicle_nlos import msgs
 from vehicle_nlos.errors import GeometryError, ParameterError
-from vehicle_nlos.geometry import GroundSampler, Region
+from vehicle_nlos.geometry import GroundSampler, Region, block_for
 from vehicle_nlos.runtime import Node, Param
 from vehicle_nlos.stabilize import StabConfig, StabResult, Stabilizer as Tracker
 from vehicle_nlos.stabilize_process import TrackerProcess
@@ -111,6 +111,9 @@ class Stabilizer(Node):
                                  type=list),
         "rho_min": Param(_R.rho_min, "observation region: inner radius (m) around the corner", min=0.0),
         "rho_max": Param(_R.rho_max, "observation region: outer radius (m)", min=0.01),
+        "sample_max_width": Param(0, "sample the ground in 2x2 pixel blocks (4x4, ...) while the image is wider "
+                                     "than this (px; 0: pixel by pixel): a moving camera's maps cost a quarter, "
+                                     "for some sensitivity (geometry.py, 'Pixel blocks')", min=0, max=100000),
         "tracker_process": Param(False, "track (and map each new homography's ground pixels) in a child "
                                         "process; on the deterministic executor (replay) it works on the next "
                                         "frame while this one goes through the graph"),
@@ -151,7 +154,8 @@ class Stabilizer(Node):
         if self.process is None:
             self.tracker = Tracker(self.H0, shape, self.config)
         try:
-            self.sampler = GroundSampler(self.region, shape, self.H0)
+            block = block_for(shape[1], self.param("sample_max_width"))
+            self.sampler = GroundSampler(self.region, shape, self.H0, block=block)
         except GeometryError as exc:
             self.broken = str(exc)
             self.log.error("observation region unusable, every ground patch is invalid: %s", exc)

@@ -232,6 +232,51 @@ def test_adopted_maps_sample_as_a_sampler_left_to_itself():
         g.GroundSampler(region, SHAPE, H0, psi_bins=90).adopt(maker.compute_maps(H0))
 
 
+def test_block_for_halves_to_the_width():
+    assert [g.block_for(w, 640) for w in (320, 640, 641, 960, 1280, 1920, 2560)] == [1, 1, 2, 2, 2, 4, 4]
+    assert g.block_for(1920, 0) == 1  # no limit
+    with pytest.raises(GeometryError, match="block"):
+        g.GroundSampler(g.Region(), SHAPE, camera_H(), block=3)
+
+
+@pytest.mark.parametrize("colour", [False, True])
+@pytest.mark.parametrize("k", [2, 4])
+def test_pixel_blocks_are_the_plain_formula_on_the_image_of_block_sums(k, colour):
+    """``block=k``: each k x k block's pixel sum (all channels) is one sample at the block's centre,
+    cells are those of the block centres, counts and n_pixels count pixels, and a cell's value is
+    the mean of its pixels (and channels) — exactly, moving (new maps) and parked (sparse path)."""
+    region = g.Region(0.3, 3.0)
+    rng = np.random.default_rng(5)
+    img = rng.integers(0, 256, (*SHAPE, 3) if colour else SHAPE, dtype=np.uint8)
+    H0 = camera_H()
+    sampler = g.GroundSampler(region, SHAPE, H0, block=k)
+    assert sampler.block_shape == (SHAPE[0] // k, SHAPE[1] // k)
+    # the grid follows the block: cells about a block's footprint, so about one block per cell
+    fine = g.GroundSampler(region, SHAPE, H0)
+    assert sampler.grid.n_rho == pytest.approx(fine.grid.n_rho / k, rel=0.1)
+    hb, wb = sampler.block_shape
+    sums = img.astype(np.int64).reshape(hb, k, wb, k, -1).sum(axis=(1, 3, 4))  # the image of block sums
+    v, u = np.mgrid[0:hb * k, 0:wb * k].astype(np.float64)
+    vc, uc = (a.reshape(hb, k, wb, k).mean(axis=(1, 3)) for a in (v, u))  # block centres: their pixels' mean
+    for H in (H0, camera_H(cam=(2.45, -6.9), yaw_deg=-13.5), camera_H(cam=(2.45, -6.9), yaw_deg=-13.5)):
+        X, Y, w = g.pixels_to_ground(H, uc, vc)
+        psi, rho = g.ground_to_polar(X, Y)
+        inside = region.contains(psi, rho) & (w * g.front_sign(H, SHAPE) > 0)
+        cell = sampler.grid.cell_index(psi[inside], rho[inside], inside=True)
+        blocks = np.bincount(cell, minlength=sampler.grid.n_rho * sampler.grid.n_psi).reshape(sampler.shape)
+        want = np.bincount(cell, weights=sums[inside], minlength=blocks.size).reshape(sampler.shape)
+        want = want / np.maximum(blocks, 1) / (k * k * (3 if colour else 1))
+        values, mask, n = sampler.sample(img, H)
+        counts = sampler.counts(H)
+        # float32 vs float64 centres may disagree for a block right on an edge
+        agree = counts == blocks * k * k
+        assert agree.mean() > 0.998 and abs(n - k * k * int(inside.sum())) <= 4e-4 * n
+        assert counts.sum() == n and np.array_equal(mask, counts > 0)
+        np.testing.assert_allclose(values[agree & mask], want[agree & mask], rtol=2e-6)
+        total = float((values.astype(np.float64) * counts).sum()) * (3 if colour else 1)
+        assert total == pytest.approx(float(sums[inside].sum()), rel=5e-4)  # every pixel of the region summed
+
+
 @pytest.mark.parametrize("n_bins", [90, 360, 1440])
 def test_binned_angle_bins_as_arctan2_does(n_bins):
     """cv2.phase stays within PHASE_ERROR of the angle (the bound binned_angle relies on, checked on

@@ -489,6 +489,38 @@ def test_node_publishes_ground_patches_and_flags_bad_frames(moving):
     assert bad.quality.state == msgs.StabState.LOST and not bad.mask.any() and bad.values.shape == good.values.shape
 
 
+def test_node_samples_a_wide_camera_in_pixel_blocks(moving):
+    """960x540 frames (wider than ``sample_max_width``) are sampled in 2x2 blocks on a grid half as
+    fine in rho, with the same pixels and the same mean grey; ``sample_max_width: 0`` samples
+    pixel by pixel."""
+    from vehicle_nlos.nodes.stabilizer import Stabilizer as Node
+    from vehicle_nlos.runtime import DeterministicExecutor
+
+    frames, Ht = moving
+    up = 1.5
+    U = np.array([[1 / up, 0.0, 0.5 / up - 0.5], [0.0, 1 / up, 0.5 / up - 0.5], [0.0, 0.0, 1.0]])
+    big = [cv2.resize(f, (int(W * up), int(H * up)), interpolation=cv2.INTER_CUBIC) for f in frames[:3]]
+    patches = {}
+    for width in (640, 0):
+        ex = DeterministicExecutor()
+        node = Node("stabilizer", params={"image_to_ground": (Ht[0] @ U).ravel().tolist(), "sample_max_width": width})
+        ex.add_node(node)
+        seen: list[msgs.GroundPatch] = []
+        ex.subscribe("/ground/patch", seen.append)
+        ex.start()
+        for k, f in enumerate(big):
+            ex.publish("camera/image_raw", msgs.Image(stamp=k / FPS, seq=k, image=f, encoding="mono8"))
+        ex.stop()
+        assert node.sampler.block == (2 if width else 1)
+        assert all(p.valid and p.counts.sum() == p.n_pixels for p in seen)
+        patches[width] = seen[-1]
+    blocks, pixels = patches[640], patches[0]
+    assert blocks.values.shape[0] == pytest.approx(pixels.values.shape[0] / 2, rel=0.1)
+    assert blocks.n_pixels == pytest.approx(pixels.n_pixels, rel=0.01)
+    mean = [float((p.values * p.counts).sum() / p.n_pixels) for p in (blocks, pixels)]
+    assert mean[0] == pytest.approx(mean[1], abs=0.5)
+
+
 def test_node_needs_a_first_homography():
     from vehicle_nlos.nodes.stabilizer import Stabilizer as Node
     from vehicle_nlos.runtime import DeterministicExecutor

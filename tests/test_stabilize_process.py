@@ -16,6 +16,7 @@ from videos import read_video
 
 from vehicle_nlos import drive as drive_format
 from vehicle_nlos import msgs
+from vehicle_nlos.errors import GeometryError
 from vehicle_nlos.geometry import GroundSampler, Region
 from vehicle_nlos.nodes.stabilizer import Stabilizer as StabilizerNode
 from vehicle_nlos.runtime import DeterministicExecutor, Param, SourceNode, ThreadedExecutor
@@ -87,6 +88,30 @@ def test_results_are_the_in_process_ones_to_the_bit(drive):
         adopted.adopt(maps)
         assert all(np.array_equal(x, y) for x, y in zip(adopted.sample(frame, a.H), sampler.sample(frame, a.H)))
     assert got[30][0].reason == "test gap"
+
+
+def test_the_maps_of_a_sampler_in_pixel_blocks_come_back_in_blocks(drive):
+    """A sampler summing 2x2 blocks (a wide camera's) is made alike in the child: its maps are the
+    in-process ones and sample the same."""
+    H0, frames = drive
+    sampler = GroundSampler(Region(), frames[0].shape, H0, block=2)
+    tp = _process(H0, frames[0].shape, StabConfig(), sampler)
+    try:
+        results = []
+        for f in frames[:6]:
+            tp.submit(f)
+            results.append(tp.result())
+    finally:
+        tp.close()
+    fed = GroundSampler(Region(), frames[0].shape, H0, block=2)
+    for (r, maps), f in zip(results[1:], frames[1:6]):
+        assert r.valid and maps.block == 2
+        mine = sampler.compute_maps(r.H)
+        assert maps.box == mine.box and np.array_equal(maps.cell, mine.cell) and np.array_equal(maps.counts, mine.counts)
+        fed.adopt(maps)
+        assert all(np.array_equal(x, y) for x, y in zip(fed.sample(f, r.H), sampler.sample(f, r.H)))
+    with pytest.raises(GeometryError, match="blocks"):
+        GroundSampler(Region(), frames[0].shape, H0).adopt(maps)
 
 
 def test_a_still_camera_gets_its_maps_once(drive):

@@ -40,6 +40,25 @@ maps each frame (bench/cornercam.py, one core: ~1.1 ms at 960x540, ~1.8 ms at
 1280x720, maps and scatter together; 2x that when the other core is busy); a
 parked one reuses them and then scatters with one sparse mat-vec (~0.1-0.2 ms).
 
+Pixel blocks (``GroundSampler(block=k)``, k a power of two; off by default).
+The image is sampled in ``k x k`` pixel blocks: each block's sum (exact, in
+uint16) is scattered as one sample by its centre, and ``counts`` /
+``n_pixels`` still count pixels (a block adds ``k^2``), so a cell's value is
+the mean of its pixels with noise variance ``lambda / n``. The cells are
+chosen from the block's footprint (``k`` times the pixel's side), and a block
+on a cell edge goes whole to one side. The per-frame maps of a moving or
+vibrating camera then cost O(blocks): a 960x540 replay went from 58 to 74
+frames/s (tracker process CPU 15.9 -> 10.6 ms a frame). Every pixel is still
+summed, but sensitivity is lost all the same. On parked drives rendered at
+960x540, 2x2 blocks raised the null spread of the detector's step statistic
+from 0.053 to 0.060 grey. They also lowered the per-frame SNR at the true
+bearing: 2.38 -> 2.06 at 1 s before emergence, and 3.40 -> 2.80 at 0.5 s.
+Pixels on the blocks' coarser grid lose nothing (0.055; 2.37 / 3.36), so the
+loss comes from the blocks themselves. The likely cause: a vibrating
+camera's texture hops between cells four pixels at a time. Hence
+`block_for` (the stabiliser node's ``sample_max_width``) is opt-in, for a
+computer that cannot otherwise keep up.
+
 Colour. ``mono8`` images are used as they are. For ``bgr8`` the three channels
 are averaged with equal weights before scattering. With independent channel
 noise of std s, the equal-weight mean has noise variance s^2/3 = 0.333 s^2
@@ -273,6 +292,29 @@ def psi_bin_centres(n_psi: int) -> np.ndarray:
     return (np.arange(n_psi) + 0.5) * (HALF_PI / n_psi)
 
 
+def block_for(width: float, max_width: int) -> int:
+    """The power of two ``k`` that brings ``width / k`` down to at most ``max_width`` (1 when 0: no limit).
+
+    Halving, not an arbitrary factor: an image (or its region's crop) halves exactly and cheaply
+    (an area resize by 2, a 2x2 block sum), and the halves nest."""
+    k = 1
+    while max_width and width / k > max_width:
+        k *= 2
+    return k
+
+
+def block_sums(image: np.ndarray, block: int) -> np.ndarray:
+    """uint16 sums of ``image`` (uint8, HxW or HxWxC with H and W multiples of ``block``) over
+    ``block x block`` pixel blocks and its channels: exact up to 257 pixels x channels a block."""
+    s = image.astype(np.uint16) if image.ndim == 2 else sum(
+        (image[..., c] for c in range(1, image.shape[2])), image[..., 0].astype(np.uint16))
+    while block > 1:
+        s = s[0::2] + s[1::2]
+        s = s[:, 0::2] + s[:, 1::2]
+        block //= 2
+    return s
+
+
 def footprint_area(H: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
     """Ground area (m^2) of the pixel at ``(u, v)``: the Jacobian determinant ``|det H| / |w|^3``."""
     Hn = H / np.cbrt(np.linalg.det(H))  # det 1 (sign kept in w): the formula needs a normalised H
@@ -296,10 +338,12 @@ class PixelMaps:
     inv_counts: np.ndarray  # float32 flat 1/counts, 0 where a cell has no pixel
     uses: int = 1
     scatter: scipy.sparse.csc_matrix | None = None  # cells x crop pixels, built once H repeats
+    block: int = 1  # the crop's pixels are blocks of block x block image pixels (inside, cell: per block)
 
     @property
     def n_pixels(self) -> int:
-        return int(self.cell.size)
+        """Image pixels in the region (``counts.sum()``)."""
+        return int(self.cell.size) * self.block ** 2
 
 
 @dataclass
@@ -309,7 +353,9 @@ class GroundSampler:
     ``GroundSampler(region, image_shape, H0)`` validates ``H0`` (GeometryError
     if the region is behind the camera or mostly off the frame) and chooses the
     grid from its pixel density, unless ``cell_size`` (m) or ``psi_bins`` are
-    given. ``sample(image, H)`` returns ``(values, mask, n_pixels)`` for one
+    given; ``block=k`` samples in ``k x k`` pixel blocks (module doc), and then
+    everything below works on the image of blocks (``H @ B`` on ``block_shape``,
+    crop boxes in block rows and columns). ``sample(image, H)`` returns ``(values, mask, n_pixels)`` for one
     frame and its own homography (pixels of a moving camera that fall off the
     frame or behind the horizon are simply absent); ``counts(H)`` the pixels
     per cell for that homography. Index maps are cached for the last ``H``:
@@ -335,7 +381,10 @@ class GroundSampler:
     psi_bins: int | None = None
     min_psi_bins: int = 360
     min_visible: float = 0.5
+    block: int = 1
     grid: PolarGrid = field(init=False)
+    block_shape: tuple[int, int] = field(init=False)
+    _B: np.ndarray = field(init=False, repr=False)  # block (u, v) -> image pixel of the block's centre
     _maps: PixelMaps | None = field(init=False, default=None, repr=False)
     _outline: np.ndarray = field(init=False, repr=False)
     _u: np.ndarray = field(init=False, repr=False)  # float32 column coordinates 0..w-1
@@ -348,7 +397,12 @@ class GroundSampler:
         self.H0 = as_homography(self.H0)
         validate_homography(self.H0, self.region, self.image_shape, min_visible=self.min_visible)
         self._outline = region_outline_ground(self.region, 64)
-        h, w = self.image_shape
+        k = self.block
+        if k not in (1, 2, 4, 8):
+            raise GeometryError(f"pixel block {k!r}: expected 1, 2, 4 or 8")
+        self.block_shape = h, w = self.image_shape[0] // k, self.image_shape[1] // k
+        c = (k - 1) / 2
+        self._B = np.array([[k, 0.0, c], [0.0, k, c], [0.0, 0.0, 1.0]])
         self._u = np.arange(w, dtype=np.float32)
         self._v = np.arange(h, dtype=np.float32)[:, None]
         self.grid = self._choose_grid()
@@ -361,7 +415,7 @@ class GroundSampler:
             if not inside.any():
                 raise GeometryError("no image pixel falls in the observation region")
             pv, pu = np.nonzero(inside)
-            size = float(np.sqrt(np.median(footprint_area(self.H0, (pu + u0).astype(np.float64),
+            size = float(np.sqrt(np.median(footprint_area(self.H0 @ self._B, (pu + u0).astype(np.float64),
                                                           (pv + v0).astype(np.float64)))))
         if not (size > 0 and math.isfinite(size)):
             raise GeometryError(f"ground cell size {size!r}: expected a positive number of metres")
@@ -382,8 +436,8 @@ class GroundSampler:
         return buf[:n].reshape(shape)
 
     def _box(self, H: np.ndarray, sign: float) -> tuple[int, int, int, int]:
-        """Crop ``(v0, v1, u0, u1)`` holding every region pixel: the outline's box, or the frame."""
-        h, w = self.image_shape
+        """Crop ``(v0, v1, u0, u1)`` holding every region pixel (of ``H`` of blocks): the outline's box, or all."""
+        h, w = self.block_shape
         u, v, wo = apply_homography(np.linalg.inv(H), self._outline[:, 0], self._outline[:, 1])  # H is checked
         if not np.all(wo > 0 if sign > 0 else wo < 0):  # the horizon crosses the region: the w test sorts it out
             return 0, h, 0, w
@@ -396,9 +450,11 @@ class GroundSampler:
         """Crop box ``(v0, v1, u0, u1)``, the crop's region-pixel mask, and those pixels' ``X``, ``-Y``, ``rho^2``.
 
         Exactly `pixels_to_ground` in float32 on the crop (same operations in
-        the same order), written into reused buffers.
+        the same order), written into reused buffers. In blocks (``H`` of image pixels).
         """
-        sign = front_sign(H, self.image_shape)
+        if self.block > 1:
+            H = H @ self._B
+        sign = front_sign(H, self.block_shape)
         v0, v1, u0, u1 = box = self._box(H, sign)
         shape = (v1 - v0, u1 - u0)
         uu, vv = self._u[u0:u1], self._v[v0:v1]
@@ -443,7 +499,9 @@ class GroundSampler:
         box, inside, X, Yneg, r2 = self._region_pixels(H)
         cell = self.grid.cell_index(binned_angle(X, Yneg, self.grid.n_psi), np.sqrt(r2, out=r2), inside=True)
         counts = np.bincount(cell, minlength=self.grid.n_psi * self.grid.n_rho)
-        return PixelMaps(H=H, box=box, inside=inside, cell=cell,
+        if self.block > 1:
+            counts *= self.block ** 2
+        return PixelMaps(H=H, box=box, inside=inside, cell=cell, block=self.block,
                          counts=counts.astype(np.int32).reshape(self.grid.shape), inv_counts=self._inverse_counts(counts))
 
     def _maps_for(self, H: np.ndarray) -> PixelMaps:
@@ -467,9 +525,9 @@ class GroundSampler:
         They replace the cached maps, as a new ``H`` would (a sampler keeps one); maps of the
         ``H`` already cached are ignored, so the samples are those of a sampler left to itself.
         """
-        if maps.inv_counts.size != self.grid.n_psi * self.grid.n_rho:
-            raise GeometryError(f"maps of {maps.inv_counts.size} cells, this sampler's grid has "
-                                f"{self.grid.n_psi * self.grid.n_rho}")
+        if maps.inv_counts.size != self.grid.n_psi * self.grid.n_rho or maps.block != self.block:
+            raise GeometryError(f"maps of {maps.inv_counts.size} cells in {maps.block} px blocks, this sampler's "
+                                f"grid has {self.grid.n_psi * self.grid.n_rho} in {self.block} px blocks")
         if self._maps is None or not np.array_equal(self._maps.H, maps.H):
             self._maps = replace(maps, uses=0, scatter=None)  # not yet used by this sampler
 
@@ -490,8 +548,13 @@ class GroundSampler:
                                 f"{self.image_shape[1]}x{self.image_shape[0]}")
         m = self._maps_for(H)
         v0, v1, u0, u1 = m.box
-        crop = image[v0:v1, u0:u1]
+        k = self.block
+        crop = image[v0 * k:v1 * k, u0 * k:u1 * k]
         scale = m.inv_counts
+        if k > 1:  # block sums of the channel sums: counts are pixels, so only the channels are left to divide
+            if crop.ndim == 3:
+                scale = scale / crop.shape[2]
+            crop = block_sums(crop, k)
         if m.scatter is not None:
             pixels = crop.reshape(-1, *crop.shape[2:])  # every crop pixel: the matrix picks the region's
         else:

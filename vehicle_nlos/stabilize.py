@@ -179,6 +179,7 @@ import numpy as np
 from vehicle_nlos import msgs
 from vehicle_nlos.corner_anchor import AnchorFilter, ground_jacobian, jacobian_entries, measure_corner
 from vehicle_nlos.errors import GeometryError, ParameterError
+from vehicle_nlos.geometry import block_for
 
 StabState = msgs.StabState
 
@@ -408,9 +409,8 @@ class Stabilizer:
             raise GeometryError("image_to_ground is singular or not finite")
         self.shape = (int(image_shape[0]), int(image_shape[1]))
         h, w = self.shape
-        self.scale = cfg.scale  # processing px / full px: halved while wider than max_width (the half image is made
-        while cfg.max_width and w * self.scale > cfg.max_width:  # anyway, and an area resize by 2 is exact and fast)
-            self.scale /= 2
+        # processing px / full px, halved while wider than max_width (the half image is made anyway)
+        self.scale = cfg.scale / block_for(w * cfg.scale, cfg.max_width)
         self._pshape = (max(8, round(h * self.scale)), max(8, round(w * self.scale)))
         self._sshape = (self._pshape[0] // 2, self._pshape[1] // 2)  # coarse pass and detection
         self._S = _pixel_scale(self._pshape, self.shape)  # full px -> processing px

@@ -117,6 +117,7 @@ class TrackerProcess:
         self._outstanding: deque[int] = deque()
         self._ready = False
         self.layout: _Layout | None = None
+        self._block = 1  # the sampler's pixel block
         self.frames = 0  # frames submitted
 
     def setup(self, H0: np.ndarray, image_shape: tuple[int, ...], config: StabConfig | None = None,
@@ -127,9 +128,11 @@ class TrackerProcess:
             raise RuntimeError("tracker process: already set up")
         grid = sampler.grid.shape if sampler is not None else (0, 0)
         self.layout = layout = _Layout((int(image_shape[0]), int(image_shape[1])), grid)
+        self._block = sampler.block if sampler is not None else 1
         made_like = None if sampler is None else {  # the sampler's constructor arguments, H0 and the shape aside
             "region": sampler.region, "cell_size": sampler.cell_size, "psi_bins": sampler.psi_bins,
-            "min_psi_bins": sampler.min_psi_bins, "min_visible": sampler.min_visible}
+            "min_psi_bins": sampler.min_psi_bins, "min_visible": sampler.min_visible,
+            "block": sampler.block}
         size = SLOTS * layout.slot_bytes
         os.ftruncate(self._fd, size)
         self._map = mmap.mmap(self._fd, size)
@@ -179,7 +182,7 @@ class TrackerProcess:
         crop = (box[1] - box[0], box[3] - box[2])
         return r, PixelMaps(H=H, box=box, inside=v["inside"][:crop[0] * crop[1]].reshape(crop).copy(),
                             cell=v["cell"][:n].astype(np.intp), counts=v["counts"].reshape(self.layout.grid).copy(),
-                            inv_counts=v["inv_counts"].copy())
+                            inv_counts=v["inv_counts"].copy(), block=self._block)
 
     def _take(self, timeout_s: float | None) -> object:
         try:

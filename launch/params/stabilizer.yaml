@@ -11,6 +11,10 @@ stabilizer:
     # observation region (geometry.Region): quarter annulus around the corner
     rho_min: 0.3
     rho_max: 3.0
+    # sample the region in 2x2 pixel blocks (4x4 ...) while the image is wider than this (geometry.py,
+    # "Pixel blocks"): the maps a vibrating or moving camera makes each frame cost a quarter (960x540 replay
+    # 58 -> 74 frames/s), but the 960x540 renders' step SNR at the true bearing falls by 10-18%
+    sample_max_width: 0     # 0: pixel by pixel
     # track, and map the ground pixels of each new homography, in a child process
     # (vehicle_nlos/stabilize_process.py): launch/replay.launch.yaml sets it, so the deterministic
     # executor's lookahead tracks frame k+1 there while frame k goes through the graph (same outputs);
