@@ -45,13 +45,15 @@ does not pay per frame.
 
 Also printed, as a diagnostic: the replay in a child process with
 OPENBLAS_NUM_THREADS=1 (OpenBLAS's thread pool slows the nodes' small matrix
-products down on 2 busy cores).
+products down on 2 busy cores); with ``--compare-blocks``, the replay and the
+latency with ``stabilizer.sample_max_width`` 640 (the ground sampled in 2x2
+pixel blocks at these sizes: faster, but less sensitive, see geometry.py).
 
 The machine is shared (2 cores, other jobs running): absolute figures are
 noisy; the ratios measured in this one run are what the targets compare.
 
     python bench/throughput.py [--sizes 960x540,1280x720] [--repeat 2] [--skip-memory] [--skip-latency]
-                               [--latency-s 20] [--compare-queued] [--compare-predecoded]
+                               [--latency-s 20] [--compare-queued] [--compare-predecoded] [--compare-blocks]
                                [--memory-minutes 10] [--memory-size 960x540]
 
 At the end, one summary table with the figures issue 8 names, then the targets.
@@ -95,6 +97,7 @@ BENCH_PKG = "vehicle_nlos_bench"
 WARMUP_S = 1.0  # latency: the first second (first keyframe, first allocations) is left out
 TARGET_RATIO = 0.5
 TARGET_FPS_960 = 120.0
+BLOCKS_WIDTH = 640  # --compare-blocks: stabilizer.sample_max_width
 TARGET_P99_MS = 20.0
 TARGET_MEM = 0.10
 NO_IMAGE = np.zeros((0, 0), np.uint8)  # an invalid frame's image, as camera_ingest publishes it
@@ -233,7 +236,7 @@ def node_ms_per_frame(report: str, frames: int) -> dict[str, float]:
     return out
 
 
-def full_replay(drive_yaml: Path, launch_file: Path | None) -> ReplayFigures:
+def full_replay(drive_yaml: Path, launch_file: Path | None, params: tuple[str, ...] = ()) -> ReplayFigures:
     from vehicle_nlos.replay import replay
 
     peak_ok = reset_peak_rss()
@@ -249,7 +252,7 @@ def full_replay(drive_yaml: Path, launch_file: Path | None) -> ReplayFigures:
     watcher.start()
     c0 = time.process_time() + _children_cpu_s()
     try:
-        r = replay(drive_yaml, launch_file=launch_file)
+        r = replay(drive_yaml, launch_file=launch_file, params=params)
     finally:
         done.set()
         watcher.join()
@@ -437,7 +440,7 @@ class LatencyFigures:
 
 
 def latency(drive_yaml: Path, launch_file: Path | None, seconds: float, inline: bool = True,
-            predecoded_s: float = 0.0) -> LatencyFigures:
+            predecoded_s: float = 0.0, stabilizer: dict | None = None) -> LatencyFigures:
     specs = _launch(drive_yaml, launch_file)
     specs = _swap(specs, "camera_ingest", "paced_camera", {"drive": str(drive_yaml), "fps": 30.0,
                                                            "duration_s": seconds, "predecoded_s": predecoded_s})
@@ -445,7 +448,7 @@ def latency(drive_yaml: Path, launch_file: Path | None, seconds: float, inline: 
     timed_specs = []
     for spec in specs:
         if spec.name == "stabilizer":  # live, as in launch/vehicle.launch.yaml: no child process to wait for
-            spec = dataclasses.replace(spec, params={**spec.params, "tracker_process": False})
+            spec = dataclasses.replace(spec, params={**spec.params, "tracker_process": False, **(stabilizer or {})})
         cls = registry.resolve(spec.pkg, spec.exec)
         if not issubclass(cls, SourceNode):
             exec_name = f"timed_{spec.exec}"
@@ -594,6 +597,9 @@ def main() -> int:
                     help="also measure the latency with every node taking its messages in its own thread")
     ap.add_argument("--compare-predecoded", action="store_true",
                     help="also measure the latency with a camera whose frames cost no host CPU (decoded up front)")
+    ap.add_argument("--compare-blocks", action="store_true",
+                    help=f"also replay and measure the latency with stabilizer.sample_max_width {BLOCKS_WIDTH} "
+                         "(2x2 pixel blocks: faster, less sensitive)")
     ap.add_argument("--memory-minutes", type=float, default=10.0, help="drive minutes of the looped run")
     ap.add_argument("--memory-size", default="960x540", help="image size of the looped run")
     ap.add_argument("--launch", type=Path, help="graph to run (default: the replay command's launch file)")
@@ -628,6 +634,11 @@ def main() -> int:
             one = replay_fps_single_blas_thread(drive_yaml, args.launch)
             print(f"  full replay, OPENBLAS_NUM_THREADS=1:  {one:7.1f} frames/s   (= {one / rep.fps:.2f} x the "
                   f"default; diagnostic, not used for the targets)")
+        if args.compare_blocks:
+            blocks = full_replay(drive_yaml, args.launch, (f"stabilizer.sample_max_width:={BLOCKS_WIDTH}",))
+            print(f"  full replay, sample_max_width {BLOCKS_WIDTH}:  {blocks.fps:7.1f} frames/s   "
+                  f"(= {blocks.fps / rep.fps:.2f} x the default, {blocks.fps / dec_fps:.2f} x decode-only; "
+                  "diagnostic: pixel blocks, less sensitive)")
         print(f"  alerts: {', '.join(rep.alerts) or 'none'}")
         print("  per-node time in the replay (ms/frame; /camera_ingest: the decode the read-ahead did not hide):")
         total_ms = 1e3 * rep.wall_s / max(rep.frames, 1)
@@ -649,6 +660,10 @@ def main() -> int:
             if args.compare_queued:
                 print_latency(latency(drive_yaml, args.launch, args.latency_s, inline=False), args.latency_s,
                               "inline=False: a queue and a thread hand-over per node")
+            if args.compare_blocks:
+                print_latency(latency(drive_yaml, args.launch, args.latency_s,
+                                      stabilizer={"sample_max_width": BLOCKS_WIDTH}),
+                              args.latency_s, f"sample_max_width {BLOCKS_WIDTH}: 2x2 pixel blocks (diagnostic)")
             if args.compare_predecoded:
                 print_latency(latency(drive_yaml, args.launch, args.latency_s, predecoded_s=UNIQUE_S),
                               args.latency_s, f"camera frames decoded up front, {UNIQUE_S:.0f} s played back and forth")
