@@ -58,16 +58,20 @@ Pipeline for one profile
    The track keeps the sign of its target (a person darker or brighter than
    what it hides) and takes the strongest candidate of that sign inside
    ``gate_deg`` of its prediction; after ``track_timeout_s`` without one it is
-   dropped. Each associated frame adds (t, bearing [parabolic sub-bin peak],
-   ln amplitude |D|) to a window of ``trend_window_s``; weighted least-squares
-   lines give the bearing, the bearing rate (deg/s, with a standard error
-   inflated by sqrt(2 tau / dt) for the filter's serial correlation, dt the
-   median spacing of neighbouring samples) and the amplitude trend
-   d(ln A)/dt. The wide filter's peak is pulled toward the
-   corner by the opposite-sign trail the moving-average background keeps of a
-   walker's recent bearings, so the *reported* bearing is the sharpest step of
-   the target's sign, within the wide filter's reach, of a narrow step filter
-   (guard 2 bins, windows 6 bins) calibrated the same way.
+   dropped. Each associated frame adds (t, bearing, ln amplitude |D|) to a
+   window of ``trend_window_s``; weighted least-squares lines give the
+   bearing, the bearing rate (deg/s, with a standard error inflated by
+   sqrt(2 tau / dt) for the filter's serial correlation, dt the median spacing
+   of neighbouring samples) and the amplitude trend d(ln A)/dt. A candidate's
+   bearing is not the wide filter's peak. That peak is pulled toward the corner
+   by the opposite-sign trail that the moving-average background keeps of a
+   walker's recent bearings, and the pull grows as the walker sweeps faster.
+   On parked_approach the wide peak sat at 31 deg, with no rate, while the
+   person swept from 50 to 34 deg in the 0.5 s before emerging. So a
+   candidate's bearing is the sharpest step of its sign within the wide
+   filter's reach, found with a narrow step filter (guard 2 bins, windows 6
+   bins) calibrated the same way, and refined to sub-bin by a parabola. The
+   bearing reported is the same search around the track's fitted bearing.
 
 Approach criterion (the physics)
 --------------------------------
@@ -561,29 +565,28 @@ class Detector:
             tr = self._track = None
         if cand.size == 0:
             return
+        sign = np.sign(z[cand])
+        bear = np.array([self._localize(self._peak_bearing(az, i, self._bearings), s) for i, s in zip(cand, sign)])
         if tr is not None:
             pred = tr.predict(t, cfg.integration_s)
-            bear = np.array([self._peak_bearing(az, i, self._bearings) for i in cand])
-            ok = (np.sign(z[cand]) == tr.sign) & (np.abs(bear - pred) <= cfg.gate_deg)
+            ok = (sign == tr.sign) & (np.abs(bear - pred) <= cfg.gate_deg)
             if not ok.any():
                 return
             sel = np.flatnonzero(ok)
             j = sel[np.argmax(az[cand[sel]])]
-            i, b = cand[j], bear[j]
         else:
-            i = cand[np.argmax(az[cand])]
-            tr = self._track = _Track(float(np.sign(z[i])))
-            b = self._peak_bearing(az, i, self._bearings)
-        tr.add(t, b, abs(float(self._D[i])), float(az[i]), cfg.trend_window_s)
+            j = int(np.argmax(az[cand]))
+            tr = self._track = _Track(float(sign[j]))
+        tr.add(t, float(bear[j]), abs(float(self._D[cand[j]])), float(az[cand[j]]), cfg.trend_window_s)
 
     def _localize(self, bearing: float, sign: float) -> float:
-        """The reported bearing of a target tracked at ``bearing``: the sharpest step of its sign nearby.
+        """The bearing of a target the wide filter places at ``bearing``: the sharpest step of its sign nearby.
 
         The wide matched filter that detects a target also sees the opposite-sign trail that
-        the moving-average background keeps of its recent bearings, which pulls its peak a few
-        degrees toward the corner. A narrow step filter (``_LOCALIZE``: guard and windows in
+        the moving-average background keeps of its recent bearings, which pulls its peak toward
+        the corner (module doc, step 5). A narrow step filter (``_LOCALIZE``: guard and windows in
         bins), calibrated like the wide one, finds the target's own step within the wide
-        filter's reach."""
+        filter's reach: the bearing of a track's candidates, and of its report."""
         i = int(np.argmin(np.abs(self._bearings - bearing)))
         lo, hi = max(i - self._reach, 0), min(i + self._reach + 1, self._zn.size)
         local = sign * self._zn[lo:hi]
