@@ -33,10 +33,17 @@ OpenCV on one thread) on its frames, with how many frames were tracked (the othe
 were STATIC: the image had not moved). The machine is shared with other jobs:
 figures are noisy; the ratio is taken in one run.
 
-    python bench/stabilize.py [--render] [--drives NAME ...]
+    python bench/stabilize.py [--render] [--drives NAME ...] [--native 960x540 1280x720]
 
 ``--render`` re-renders each drive's scenario with the current simulator into a
 temporary folder first (the committed videos may predate a simulator fix).
+``--native WxH`` also renders each moving drive's scenario at that size (cached
+with bench/throughput.py's drives; ~1 min a drive at 960x540, ~2 at 1280x720 the
+first time) and scores it from the same start frames: the default, which tracks
+a frame wider than ``max_width`` (640 px) at half size, against full resolution.
+Measured: 960x540 corner median / p95 0.35 / 1.33 px, ground 0.76 cm (full
+resolution 0.38 / 1.67 px, 1.08 cm); 1280x720 0.33 / 1.24 px, 0.59 cm (full
+0.38 / 1.66 px, 0.72 cm): the targets below are met at both sizes.
 """
 
 from __future__ import annotations
@@ -141,6 +148,61 @@ def rerender(yml: Path, tmp: Path) -> Path:
     return render_drive(load_scenario(ROOT / "sim_data/scenarios" / f"{yml.parent.name}.yaml"), tmp / yml.parent.name)
 
 
+def native(yml: Path, size: tuple[int, int]) -> Path:
+    """The drive's scenario rendered at ``size`` (W, H), from the bench cache or rendered into it now."""
+    import dataclasses
+    import hashlib
+    import shutil
+
+    from throughput import cache_dir
+
+    from vehicle_nlos.sim.scenario import load_scenario
+    from vehicle_nlos.sim.simulate import render_drive
+
+    scenario = ROOT / "sim_data/scenarios" / f"{yml.parent.name}.yaml"
+    key = hashlib.sha256(scenario.read_bytes() + f"{size[0]}x{size[1]} native v1".encode()).hexdigest()[:10]
+    folder = cache_dir() / f"{yml.parent.name}_{size[0]}x{size[1]}_{key}"
+    if not (folder / "drive.yaml").exists():
+        sc = load_scenario(scenario)
+        sc = dataclasses.replace(sc, camera=dataclasses.replace(sc.camera, width=size[0], height=size[1]))
+        partial = folder.with_name(folder.name + ".partial")
+        shutil.rmtree(partial, ignore_errors=True)
+        t = time.perf_counter()
+        render_drive(sc, partial)
+        partial.replace(folder)
+        print(f"  rendered {yml.parent.name} at {size[0]}x{size[1]} into {folder} ({time.perf_counter() - t:.0f} s)")
+    return folder / "drive.yaml"
+
+
+NATIVE = {"default (max_width 640)": StabConfig(), "full resolution": StabConfig(max_width=0)}
+
+
+def native_summary(drives: list[Path], size: tuple[int, int]) -> None:
+    """The moving drives rendered at ``size``: NATIVE's settings from START_FRAMES, summarised as above."""
+    spreads: dict[str, list[dict]] = {}
+    for yml in drives:
+        committed = drive_format.load_truth(yml.parent / "truth.json")
+        if not moves([committed.homography(k) for k in range(committed.frames)]):
+            continue  # the same scenario at another size moves alike: a parked one is not rendered
+        d = drive_format.load(native(yml, size))
+        frames = decode(d.video)
+        tr = drive_format.load_truth(d.truth_path)
+        truth = [tr.homography(k) for k in range(len(frames))]
+        for label, cfg in NATIVE.items():
+            spreads.setdefault(label, []).append(spread(frames, truth, d.image_to_ground, d.fps, cfg))
+    for label, sps in spreads.items():
+        print(f"{size[0]}x{size[1]} rendered natively, {label} over {len(sps)} moving drives x {len(START_FRAMES)} "
+              f"start frames: {summary(sps)}")
+
+
+def summary(sps: list[dict]) -> str:
+    """Geometric mean over drives of each figure's mean over the start frames."""
+    def gmean(key: str) -> float:
+        return float(np.exp(np.mean([np.log(max(np.mean(sp[key]), 1e-3)) for sp in sps])))
+    return (f"corner px median {gmean('corner_med'):.2f} p95 {gmean('corner_p95'):.2f} | "
+            f"ground cm rms median {gmean('ground_med'):.2f}")
+
+
 def upscale_video(frames: list[np.ndarray], size: tuple[int, int], fps: float, path: Path) -> None:
     import av
 
@@ -181,6 +243,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--render", action="store_true", help="re-render the scenarios with the current simulator")
     ap.add_argument("--drives", nargs="*", help="drive folder names (default: every sim drive with per-frame truth)")
+    ap.add_argument("--native", nargs="*", default=[], metavar="WxH",
+                    help="also score the moving drives rendered natively at these sizes (cached)")
     args = ap.parse_args()
     cv2.setNumThreads(1)
     with tempfile.TemporaryDirectory() as tmpdir:
@@ -214,11 +278,10 @@ def main() -> None:
                           f"{' '.join(f'{v:.2f}' for v in sp['ground_med'])}")
             first.setdefault("moving" if moving else "parked", (frames, d.image_to_ground, d.fps, yml.parent.name))
         for label, sps in spreads.items():
-            def gmean(key: str) -> float:
-                return float(np.exp(np.mean([np.log(max(np.mean(sp[key]), 1e-3)) for sp in sps])))
             print(f"{label} over {len(sps)} moving drives x {len(START_FRAMES)} start frames (geometric mean of "
-                  f"the means): corner px median {gmean('corner_med'):.2f} p95 {gmean('corner_p95'):.2f} | "
-                  f"ground cm rms median {gmean('ground_med'):.2f}")
+                  f"the means): {summary(sps)}")
+        for size in args.native:
+            native_summary(drives, tuple(int(v) for v in size.split("x")))
         print("targets: corner median < 0.5 px, p95 < 1.5 px; ground < 1 cm within 3 m; >= 150 frames/s at 960x540")
         for kind, (frames, H0, fps, name) in first.items():
             print(f"speed, {kind} ({name}; one OpenCV thread; noisy, shared machine):")
