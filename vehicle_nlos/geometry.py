@@ -355,10 +355,10 @@ class GroundSampler:
     grid from its pixel density, unless ``cell_size`` (m) or ``psi_bins`` are
     given; ``block=k`` samples in ``k x k`` pixel blocks (module doc), and then
     everything below works on the image of blocks (``H @ B`` on ``block_shape``,
-    crop boxes in block rows and columns). ``sample(image, H)`` returns ``(values, mask, n_pixels)`` for one
-    frame and its own homography (pixels of a moving camera that fall off the
-    frame or behind the horizon are simply absent); ``counts(H)`` the pixels
-    per cell for that homography. Index maps are cached for the last ``H``:
+    crop boxes in block rows and columns). ``sample(image, H)`` returns
+    ``(values, mask, n_pixels)`` for one frame and its own homography (pixels
+    of a moving camera that fall off the frame or behind the horizon are simply
+    absent); ``counts(H)`` the pixels per cell for that homography. Index maps are cached for the last ``H``:
     a parked camera pays the geometry once and then ~1 sparse mat-vec/frame.
 
     Cost of a new ``H`` (a moving camera): the ground point of every pixel of
