@@ -566,18 +566,24 @@ class Detector:
         if cand.size == 0:
             return
         sign = np.sign(z[cand])
-        bear = np.array([self._localize(self._peak_bearing(az, i, self._bearings), s) for i, s in zip(cand, sign)])
+
+        def bearing(j: int) -> float:
+            return self._localize(self._peak_bearing(az, cand[j], self._bearings), sign[j])
+
         if tr is not None:
             pred = tr.predict(t, cfg.integration_s)
-            ok = (sign == tr.sign) & (np.abs(bear - pred) <= cfg.gate_deg)
-            if not ok.any():
+            same = np.flatnonzero(sign == tr.sign)  # only these can feed the track: only these are placed
+            bear = np.array([bearing(j) for j in same])
+            near = np.abs(bear - pred) <= cfg.gate_deg
+            if not near.any():
                 return
-            sel = np.flatnonzero(ok)
-            j = sel[np.argmax(az[cand[sel]])]
+            k = int(np.argmax(np.where(near, az[cand[same]], -np.inf)))
+            j, b = same[k], float(bear[k])
         else:
             j = int(np.argmax(az[cand]))
             tr = self._track = _Track(float(sign[j]))
-        tr.add(t, float(bear[j]), abs(float(self._D[cand[j]])), float(az[cand[j]]), cfg.trend_window_s)
+            b = bearing(j)
+        tr.add(t, b, abs(float(self._D[cand[j]])), float(az[cand[j]]), cfg.trend_window_s)
 
     def _localize(self, bearing: float, sign: float) -> float:
         """The bearing of a target the wide filter places at ``bearing``: the sharpest step of its sign nearby.

@@ -117,7 +117,6 @@ class TrackerProcess:
         self._outstanding: deque[int] = deque()
         self._ready = False
         self.layout: _Layout | None = None
-        self._block = 1  # the sampler's pixel block
         self.frames = 0  # frames submitted
 
     def setup(self, H0: np.ndarray, image_shape: tuple[int, ...], config: StabConfig | None = None,
@@ -128,7 +127,6 @@ class TrackerProcess:
             raise RuntimeError("tracker process: already set up")
         grid = sampler.grid.shape if sampler is not None else (0, 0)
         self.layout = layout = _Layout((int(image_shape[0]), int(image_shape[1])), grid)
-        self._block = sampler.block if sampler is not None else 1
         made_like = None if sampler is None else {  # the sampler's constructor arguments, H0 and the shape aside
             "region": sampler.region, "cell_size": sampler.cell_size, "psi_bins": sampler.psi_bins,
             "min_psi_bins": sampler.min_psi_bins, "min_visible": sampler.min_visible,
@@ -177,12 +175,12 @@ class TrackerProcess:
             self._outstanding.popleft()
         if maps is None:
             return r, None
-        H, box, n = maps  # the arrays are in the slot: copied out, the slot is the next frame's
+        H, box, n, block = maps  # the arrays are in the slot: copied out, the slot is the next frame's
         v = self._slots[slot]
         crop = (box[1] - box[0], box[3] - box[2])
         return r, PixelMaps(H=H, box=box, inside=v["inside"][:crop[0] * crop[1]].reshape(crop).copy(),
                             cell=v["cell"][:n].astype(np.intp), counts=v["counts"].reshape(self.layout.grid).copy(),
-                            inv_counts=v["inv_counts"].copy(), block=self._block)
+                            inv_counts=v["inv_counts"].copy(), block=block)
 
     def _take(self, timeout_s: float | None) -> object:
         try:
@@ -243,7 +241,7 @@ class _Child:
         v["cell"][:m.cell.size] = m.cell
         v["counts"][:] = m.counts.reshape(-1)
         v["inv_counts"][:] = m.inv_counts
-        return r, (m.H, m.box, int(m.cell.size))
+        return r, (m.H, m.box, int(m.cell.size), m.block)
 
 
 def _serve(conn: Connection, fd: int) -> None:
