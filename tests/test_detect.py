@@ -163,7 +163,9 @@ def test_noise_alone_is_rarely_taken_for_an_approach():
     """Ten 80-s runs of the over-confident correlated noise above: a noise track that happens to
     drift toward the corner fast enough is an APPROACHING episode. Measured over twenty runs: 5
     episodes in 27 min. Feeding the track the wide filter's peaks instead of the localised
-    bearings also gave 5, and ``rate_sigma`` 1.5 instead of 2 gives 5 here (3 at 2)."""
+    bearings also gave 5, and ``rate_sigma`` 1.5 instead of 2 gives 5 here (3 at 2). Switching
+    a track that missed a frame to the strongest candidate gives 5 (3 here); keeping two tracks
+    and declaring on either gave 10 (6 here)."""
     episodes = [approach_episodes(run(make_profiles(None, 2400, seed=seed))) for seed in range(10)]
     assert sum(episodes) <= 4, episodes
 
@@ -344,14 +346,13 @@ def test_negative_sim_drive_through_the_whole_graph_never_approaches(tmp_path):
 
 
 def test_approaching_sim_drive_through_the_whole_graph_is_flagged_and_held(tmp_path):
-    """parked_approach replayed camera -> CAN: the approaching person is flagged APPROACHING by the time
-    they step out (at most 0.5 s after t_emerge), and once raised the alert is held without a gap for
-    approach_hold_s. Issue 6 asks for >= 1 s *before* t_emerge; on these drives the signal does not give
-    it reliably (bench/detection_starts.py: 1 of 56 approaching runs in time). The render before the
-    simulator's near-wall fix of 2026-12-17 happened to give a 1.37 s lead from start 0, which this test
-    held; from starts 0.2 and 0.3 s the same render missed too."""
+    """parked_approach replayed camera -> CAN: the approaching person is flagged APPROACHING before they
+    step out, and once raised the alert is held without a gap for approach_hold_s. Issue 6 asks for
+    >= 1 s before t_emerge; on these drives the signal does not give it (bench/detection_starts.py). The
+    lead here is 0.50 s; it was 0.00 while a track that missed a frame coasted on (detect.py, step 5:
+    it sat on a flicker near 87 deg while the person swept past 60 deg), which this test catches."""
     alerts, score = _replay_sim_drive("parked_approach", tmp_path)
     assert score.approaching and score.bad_crc == 0
-    assert score.lead_s is not None and score.lead_s >= -0.5
+    assert score.lead_s is not None and score.lead_s >= 0.3, score.lead_s
     t0 = score.t_first_approach
     assert all(a.level == A_ for a in alerts if t0 < a.t <= t0 + DetectorConfig().approach_hold_s)

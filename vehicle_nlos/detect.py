@@ -57,8 +57,13 @@ Pipeline for one profile
    (above the exit level to start a track, above ``track_sigma`` to feed one).
    The track keeps the sign of its target (a person darker or brighter than
    what it hides) and takes the strongest candidate of that sign inside
-   ``gate_deg`` of its prediction; after ``track_timeout_s`` without one it is
-   dropped. Each associated frame adds (t, bearing, ln amplitude |D|) to a
+   ``gate_deg`` of its prediction. A frame without one ends the track at once if
+   some other candidate could start a track (the strongest such one does), and
+   otherwise after ``track_timeout_s`` of such frames. A track that locked onto
+   a blob of noise would else hide the person for as long as the blob comes back
+   within the timeout: on parked_approach the track sat on a flicker at 75-87
+   deg for 0.8 s while the person swept from 67 to 59 deg, and APPROACHING came
+   0.5 s later than with the switch. Each associated frame adds (t, bearing, ln amplitude |D|) to a
    window of ``trend_window_s``; weighted least-squares lines give the
    bearing, the bearing rate (deg/s, with a standard error inflated by
    sqrt(2 tau / dt) for the filter's serial correlation, dt the median spacing
@@ -174,7 +179,7 @@ class DetectorConfig:
     null_time_constant_s: float = 5.0  # running calibration of the null scale
     track_sigma: float = 2.0  # an existing track is fed by peaks above this (a new one needs the exit level)
     gate_deg: float = 10.0  # track association gate around the predicted bearing
-    track_timeout_s: float = 0.4  # coast this long without a candidate, then drop
+    track_timeout_s: float = 0.4  # coast this long while no candidate at all (none to switch to), then drop
     trend_window_s: float = 0.8  # window of the bearing-rate and amplitude-trend fits
     min_track_s: float = 0.3  # track age before APPROACHING may be declared
     approach_rate_dps: float = 4.0  # bearing must fall faster than this (deg/s)
@@ -500,7 +505,7 @@ class Detector:
         detected = peak > (z_exit if self.level in (AlertLevel.MOTION, AlertLevel.APPROACHING) else z_enter)
         if detected:
             self._last_det = t
-        self._associate(t, z, z_exit if self._track is None else min(z_exit, cfg.track_sigma))
+        self._associate(t, z, z_exit)
 
         b_fit = a_fit = None
         if self._track is not None:
@@ -552,13 +557,13 @@ class Detector:
             det.confidence = c_det
         return det
 
-    def _associate(self, t: float, z: np.ndarray, z_min: float) -> None:
+    def _associate(self, t: float, z: np.ndarray, z_start: float) -> None:
         """Update the strongest-target track with this frame's candidates (local maxima of |z| above
-        ``z_min``: the exit level to start a track, ``track_sigma`` to keep one)."""
+        ``track_sigma`` to feed the track, above ``z_start``, the exit level, to start one)."""
         cfg = self.cfg
         az = np.abs(z)
         pad = np.concatenate(([-np.inf], az, [-np.inf]))
-        is_max = (az >= pad[:-2]) & (az >= pad[2:]) & (az > z_min)
+        is_max = (az >= pad[:-2]) & (az >= pad[2:]) & (az > min(z_start, cfg.track_sigma))
         cand = np.flatnonzero(is_max)
         tr = self._track
         if tr is not None and t - tr.last_hit > cfg.track_timeout_s:
@@ -575,15 +580,18 @@ class Detector:
             same = np.flatnonzero(sign == tr.sign)  # only these can feed the track: only these are placed
             bear = np.array([bearing(j) for j in same])
             near = np.abs(bear - pred) <= cfg.gate_deg
-            if not near.any():
+            if near.any():
+                k = int(np.argmax(np.where(near, az[cand[same]], -np.inf)))
+                j, b = same[k], float(bear[k])
+                tr.add(t, b, abs(float(self._D[cand[j]])), float(az[cand[j]]), cfg.trend_window_s)
                 return
-            k = int(np.argmax(np.where(near, az[cand[same]], -np.inf)))
-            j, b = same[k], float(bear[k])
-        else:
-            j = int(np.argmax(az[cand]))
-            tr = self._track = _Track(float(sign[j]))
-            b = bearing(j)
-        tr.add(t, b, abs(float(self._D[cand[j]])), float(az[cand[j]]), cfg.trend_window_s)
+        # no track, or none of this frame's candidates continues it: the strongest candidate that could start
+        # a track replaces it (a track that locked onto a noise blob must not hide a target for its timeout)
+        j = int(np.argmax(az[cand]))
+        if az[cand[j]] <= z_start:
+            return
+        tr = self._track = _Track(float(sign[j]))
+        tr.add(t, bearing(j), abs(float(self._D[cand[j]])), float(az[cand[j]]), cfg.trend_window_s)
 
     def _localize(self, bearing: float, sign: float) -> float:
         """The bearing of a target the wide filter places at ``bearing``: the sharpest step of its sign nearby.

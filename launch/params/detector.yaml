@@ -22,7 +22,8 @@ detector:
     # -- track of the strongest target ----------------------------------------------------------
     track_sigma: 2.0            # a track is fed by peaks above this calibrated score (started by the exit level)
     gate_deg: 10.0              # association gate around the predicted bearing
-    track_timeout_s: 0.4        # coast this long without a candidate, then drop the track
+    track_timeout_s: 0.4        # coast this long without a candidate, then drop the track (a frame whose
+                                # candidates are all outside the gate switches to the strongest at once)
     trend_window_s: 0.8         # window of the bearing-rate and amplitude-trend fits
     # -- approach criterion: bearing sweeps toward 0 while the signal does not fade --------------
     min_track_s: 0.3            # track age before APPROACHING may be declared
