@@ -101,7 +101,12 @@ the tracked target:
   test rejects a clear fade rather than demanding a clear rise; the bearing
   sweep carries most of the evidence);
 * a track at least ``min_track_s`` long with at least 6 associated frames, and
-  the target still detected.
+  the target still detected. Its bearings come through the Kalman filter
+  (time constant ``integration_s``), so a track younger than about that has
+  hardly one independent bearing, and the filter settling onto a blob that
+  has just appeared looks like a smooth slow sweep with a tiny residual: at
+  0.3 s, a blob appearing at 68 deg in the last 0.3 s of moving_walking_away
+  (started at 0.3 s) was APPROACHING at -6 deg/s; 0.4 s leaves it MOTION.
 
 What this rejects: walking away sweeps toward 90 deg (rate > 0) while fading;
 standing still has no bearing rate (and the moving-average background absorbs
@@ -181,7 +186,7 @@ class DetectorConfig:
     gate_deg: float = 10.0  # track association gate around the predicted bearing
     track_timeout_s: float = 0.4  # coast this long while no candidate at all (none to switch to), then drop
     trend_window_s: float = 0.8  # window of the bearing-rate and amplitude-trend fits
-    min_track_s: float = 0.3  # track age before APPROACHING may be declared
+    min_track_s: float = 0.4  # track age before APPROACHING may be declared
     approach_rate_dps: float = 4.0  # bearing must fall faster than this (deg/s)
     rate_sigma: float = 2.0  # ... and significantly: rate / se < -rate_sigma
     max_tan_rate_per_s: float = 2.0  # ... but no faster than a walker can: |d tan(b)/dt| = v / Y <= this (1/s)

@@ -26,7 +26,8 @@ detector:
                                 # candidates are all outside the gate switches to the strongest at once)
     trend_window_s: 0.8         # window of the bearing-rate and amplitude-trend fits
     # -- approach criterion: bearing sweeps toward 0 while the signal does not fade --------------
-    min_track_s: 0.3            # track age before APPROACHING may be declared
+    min_track_s: 0.4            # track age before APPROACHING may be declared (about the filter's
+                                # time constant: a younger track has hardly one independent bearing)
     approach_rate_dps: 4.0      # the bearing must fall faster than 4 deg/s (~5 m out at walking speed) ...
     rate_sigma: 2.0             # ... and significantly: rate / standard error < -2 ...
     max_tan_rate_per_s: 2.0     # ... but no faster than a walker: |d tan(b)/dt| = speed / distance from the wall
