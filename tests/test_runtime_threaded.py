@@ -34,8 +34,12 @@ def test_timers_run_on_the_live_clock_and_stats_are_printable():
     ex.add_node(Reporter("reporter", params={"period_s": 0.05}))
     statuses = []
     ex.subscribe("/nlos/can_status", statuses.append)
+    t0 = time.monotonic()
     ex.run(duration_s=0.6, handle_signals=False)
-    assert 5 <= len(statuses) <= 13  # 12 at exactly 20 Hz; the machine is shared, so some slack
+    elapsed = time.monotonic() - t0  # 0.6 s plus starting and stopping the threads (longer on a busy machine)
+    # 20 Hz from the timer's creation: at most one call per period (a late timer skips, never bursts),
+    # and at least half of them on a shared machine
+    assert 5 <= len(statuses) <= elapsed / 0.05 + 1, (len(statuses), elapsed)
     assert abs(statuses[-1].stamp - time.monotonic()) < 1.0  # live: now() is the monotonic clock
     report = ex.report()
     assert "/camera/image_raw" in report and "/smoother" in report and "/reporter" in report
