@@ -30,8 +30,10 @@ class Background(Node):
     PARAMS = {
         "time_constant_s": Param(_D.time_constant_s, "EMA time constant (s)", min=0.05, max=600.0),
         "warmup_frames": Param(_D.warmup_frames, "observations before a ground cell is used", min=1, max=10000),
-        "jump_fraction": Param(_D.jump_fraction, "global gain change that resets the background (fraction)",
-                               min=0.001, max=10.0),
+        "jump_fraction": Param(_D.jump_fraction, "frame-to-frame change of the global gain that resets the "
+                               "background (fraction)", min=0.001, max=10.0),
+        "max_gain_change": Param(_D.max_gain_change, "global gain away from 1 (the light the background was learnt "
+                                 "in) that resets it (fraction)", min=0.001, max=10.0),
         "min_warm_fraction": Param(_D.min_warm_fraction, "residual invalid while fewer of the observed pixels "
                                    "are in warmed cells", min=0.0, max=1.0),
         "gain_compensation": Param(_D.gain_compensation, "subtract the background scaled by the frame's global gain"),

@@ -87,11 +87,46 @@ def test_exposure_jump_reinitialises_instead_of_a_huge_residual():
     assert not after.reset
     assert np.std(after.values[after.mask] * np.sqrt(counts[after.mask])) == pytest.approx(1.5, rel=0.1)
     # without the reset the textured floor would leave a residual of 0.25 * 120 = 30 levels
-    slow = GroundBackground(warmup_frames=15, jump_fraction=10.0, gain_compensation=False)
+    slow = GroundBackground(warmup_frames=15, jump_fraction=10.0, max_gain_change=10.0, gain_compensation=False)
     for k in range(60):
         slow.update(frame(rng, base, counts), counts > 0, counts, k / FPS)
     r = slow.update(frame(rng, base, counts, gain=1.25), counts > 0, counts, 60 / FPS)
     assert r.valid and np.abs(r.values[r.mask]).mean() > 20
+
+
+def test_passing_clouds_are_compensated_not_reset():
+    """Clouds of 5% rms on a 4 s time scale (the sim's parked_clouds drives): the 2 s average lags the light by
+    ~7%, beyond jump_fraction, but never by 5% in one frame. No reset, and the gain leaves a noise-sized residual."""
+    rng = np.random.default_rng(4)
+    base = floor(rng)
+    counts = rng.integers(1, 3, SHAPE)
+    bg = GroundBackground()
+    gains, stds = [], []
+    for k in range(600):
+        light = 1.0 + 0.07 * math.sin(2 * math.pi * k / FPS / 4.0) + 0.03 * math.sin(2 * math.pi * k / FPS / 1.7)
+        r = bg.update(frame(rng, base, counts, gain=light), counts > 0, counts, k / FPS)
+        if r.valid:
+            gains.append(r.gain)
+            stds.append(np.std(r.values[r.mask] * np.sqrt(counts[r.mask])))
+    assert max(abs(g - 1.0) for g in gains) > bg.jump_fraction  # the old |g - 1| test would have reset
+    assert bg.resets == 0 and len(stds) == 600 - bg.warmup_frames
+    assert max(stds) < 1.5 * 1.15
+
+
+def test_a_fast_ramp_beyond_max_gain_change_resets():
+    """4% a frame (auto-exposure hunting) never trips the frame-to-frame test; 25% away from the background's light
+    does."""
+    rng = np.random.default_rng(5)
+    base = floor(rng)
+    counts = rng.integers(1, 3, SHAPE)
+    bg = GroundBackground()
+    for k in range(60):
+        bg.update(frame(rng, base, counts), counts > 0, counts, k / FPS)
+    results = [bg.update(frame(rng, base, counts, gain=1.04 ** (j + 1)), counts > 0, counts, (60 + j) / FPS)
+               for j in range(12)]
+    first = next(j for j, r in enumerate(results) if r.reset)
+    assert bg.resets >= 1 and 1.04 ** (first + 1) > 1.0 + bg.max_gain_change - 0.05
+    assert all(r.valid for r in results[:first])
 
 
 @pytest.mark.parametrize("motion", [False, True])

@@ -22,11 +22,20 @@ texture-shaped residual; ``g`` removes it and the constant column of the
 inference absorbs what is left. A hidden person changes the floor by ~0.1%,
 so ``g`` takes from them only their mean over the region.
 
-Reset. When ``|g - 1| > jump_fraction`` (default 5%: 50x a person's signal, and
-above the lag of a cloud dimming by 10% in 10 s, which is ~2% at 2 s) the
-change is too sudden for an average: the background restarts from this frame
-(``reset``), and frames are invalid until at least ``min_warm_fraction`` of
-the observed pixels lie in warmed cells again.
+Reset. When the gain jumps from one frame to the next, ``|g / g_prev - 1| >
+jump_fraction`` (default 5%: 50x a person's signal; a cloud changes the light
+by a fraction of a percent a frame), the change is too sudden for an average:
+the background restarts from this frame (``reset``), and frames are invalid
+until at least ``min_warm_fraction`` of the observed pixels lie in warmed cells
+again. The test is on the frame-to-frame change, not on ``|g - 1|``: the
+average lags a changing light by about ``time_constant_s``, and clouds of 5%
+rms on a 4 s time scale (the sim's parked_clouds drives) took ``g`` 5-7% away
+from 1 every 1.5-2 s. Measured on parked_clouds_approach: three resets, each
+followed by the background's and the detector's warm-ups, left it unavailable
+until 8.7 s of its 10 s; ``g`` itself cancels such a change (above). A light
+that has drifted more than ``max_gain_change`` from the background
+(``|g - 1|``, default 25%) also resets it: that much change is rarely a pure
+scaling of the floor.
 
 Texture motion (``motion_compensation``). A camera that vibrates by a
 fraction of a pixel (or a homography that is off by as much) moves the
@@ -212,6 +221,7 @@ class GroundBackground:
     time_constant_s: float = 2.0
     warmup_frames: int = 15
     jump_fraction: float = 0.05
+    max_gain_change: float = 0.25
     min_warm_fraction: float = 0.5
     gain_compensation: bool = True
     motion_compensation: bool = False  # off: see the module doc (end to end it did not help the detector)
@@ -230,11 +240,13 @@ class GroundBackground:
         self._bg: np.ndarray | None = None
         self._k: np.ndarray | None = None  # observations per cell (float32, saturates at warm-up scale)
         self._stamp: float | None = None
+        self._gain = 1.0  # the last frame's global gain (1 right after a restart: the background is that frame)
         self._motion: TextureMotion | None = None
 
     def _restart(self, y: np.ndarray, obs: np.ndarray) -> None:
         self._bg = np.where(obs, y, 0.0).astype(np.float32)
         self._k = obs.astype(np.float32)
+        self._gain = 1.0
 
     def update(self, values: np.ndarray, mask: np.ndarray, counts: np.ndarray | None, stamp: float) -> BackgroundResult:
         y = np.asarray(values, dtype=np.float32)
@@ -250,10 +262,13 @@ class GroundBackground:
         w = np.multiply(n, k > 0, dtype=np.float32).ravel()  # observed cells that have a background
         wsum_bg = float(np.dot(w, bg.ravel()))
         gain = float(np.dot(w, y.ravel())) / wsum_bg if wsum_bg > 0 else 1.0
-        if abs(gain - 1.0) > self.jump_fraction:
+        jump = gain / self._gain - 1.0
+        if abs(jump) > self.jump_fraction or abs(gain - 1.0) > self.max_gain_change:
             self.resets += 1
             self._restart(y, obs)
-            return self._invalid(y, reset=True, reason=f"global change x{gain:.3f}: background reset")
+            return self._invalid(y, reset=True, reason=f"global change x{gain:.3f} ({jump:+.1%} in one frame): "
+                                 "background reset")
+        self._gain = gain
         warm = obs & (k >= self.warmup_frames)
         resid = y - np.float32(gain if self.gain_compensation else 1.0) * bg
         resid *= warm

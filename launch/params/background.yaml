@@ -6,7 +6,10 @@ background:
                               # in 2 s, so the average keeps up with the floor but not with the person
     warmup_frames: 15         # a ground cell is used after 15 observations (0.5 s): its running-mean background
                               # then adds <= 1/15 to the residual variance
-    jump_fraction: 0.05       # |global gain - 1| above 5% (50x a person's signal) resets the background
+    jump_fraction: 0.05       # the global gain changing by 5% from one frame to the next (50x a person's signal;
+                              # a cloud is a fraction of a percent a frame) resets the background
+    max_gain_change: 0.25     # ... and so does |global gain - 1| above 25% (the light has changed that much
+                              # since the background was learnt)
     min_warm_fraction: 0.5    # the residual is invalid while under half the observed pixels are warmed up
     gain_compensation: true   # residual = frame - gain * background: slow exposure/cloud changes cancel
     motion_compensation: false # regress out the residual sub-pixel camera vibration leaves on the floor texture
