@@ -63,9 +63,9 @@ Pipeline for one profile
    a blob of noise would else hide the person for as long as the blob comes back
    within the timeout: on parked_approach the track sat on a flicker at 75-87
    deg for 0.8 s while the person swept from 67 to 59 deg, and APPROACHING came
-   0.5 s later than with the switch. Each associated frame adds (t, bearing, ln amplitude |D|) to a
-   window of ``trend_window_s``; weighted least-squares lines give the
-   bearing, the bearing rate (deg/s, with a standard error inflated by
+   0.5 s later than with the switch. Each associated frame adds (t, bearing,
+   ln amplitude |D|) to a window of ``trend_window_s``; weighted least-squares
+   lines give the bearing, the bearing rate (deg/s, with a standard error inflated by
    sqrt(2 tau / dt) for the filter's serial correlation, dt the median spacing
    of neighbouring samples) and the amplitude trend d(ln A)/dt. A candidate's
    bearing is not the wide filter's peak. That peak is pulled toward the corner
@@ -184,7 +184,7 @@ class DetectorConfig:
     null_time_constant_s: float = 5.0  # running calibration of the null scale
     track_sigma: float = 2.0  # an existing track is fed by peaks above this (a new one needs the exit level)
     gate_deg: float = 10.0  # track association gate around the predicted bearing
-    track_timeout_s: float = 0.4  # coast this long while no candidate at all (none to switch to), then drop
+    track_timeout_s: float = 0.4  # coast this long while no candidate could start a track, then drop
     trend_window_s: float = 0.8  # window of the bearing-rate and amplitude-trend fits
     min_track_s: float = 0.4  # track age before APPROACHING may be declared
     approach_rate_dps: float = 4.0  # bearing must fall faster than this (deg/s)
