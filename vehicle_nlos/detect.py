@@ -65,18 +65,19 @@ Pipeline for one profile
    deg for 0.8 s while the person swept from 67 to 59 deg, and APPROACHING came
    0.5 s later than with the switch. Each associated frame adds (t, bearing,
    ln amplitude |D|) to a window of ``trend_window_s``; weighted least-squares
-   lines give the bearing, the bearing rate (deg/s, with a standard error inflated by
-   sqrt(2 tau / dt) for the filter's serial correlation, dt the median spacing
-   of neighbouring samples) and the amplitude trend d(ln A)/dt. A candidate's
-   bearing is not the wide filter's peak. That peak is pulled toward the corner
-   by the opposite-sign trail that the moving-average background keeps of a
-   walker's recent bearings, and the pull grows as the walker sweeps faster.
-   On parked_approach the wide peak sat at 31 deg, with no rate, while the
-   person swept from 50 to 34 deg in the 0.5 s before emerging. So a
-   candidate's bearing is the sharpest step of its sign within the wide
-   filter's reach, found with a narrow step filter (guard 2 bins, windows 6
-   bins) calibrated the same way, and refined to sub-bin by a parabola. The
-   bearing reported is the same search around the track's fitted bearing.
+   lines give the bearing, the bearing rate (deg/s, with a standard error
+   inflated by sqrt(2 tau / dt) for the filter's serial correlation, dt the
+   median spacing of neighbouring samples) and the amplitude trend d(ln A)/dt.
+   A candidate's bearing is not the wide filter's peak. That peak is pulled
+   toward the corner by the opposite-sign trail that the moving-average
+   background keeps of a walker's recent bearings, and the pull grows as the
+   walker sweeps faster. On parked_approach the wide peak sat at 31 deg, with
+   no rate, while the person swept from 50 to 34 deg in the 0.5 s before
+   emerging. So a candidate's bearing is the sharpest step of its sign within
+   the wide filter's reach, found with a narrow step filter (guard 2 bins,
+   windows 6 bins) calibrated the same way, and refined to sub-bin by a
+   parabola. The bearing reported is the same search around the track's fitted
+   bearing.
 
 Approach criterion (the physics)
 --------------------------------
@@ -588,15 +589,17 @@ class Detector:
             if near.any():
                 k = int(np.argmax(np.where(near, az[cand[same]], -np.inf)))
                 j, b = same[k], float(bear[k])
-                tr.add(t, b, abs(float(self._D[cand[j]])), float(az[cand[j]]), cfg.trend_window_s)
-                return
-        # no track, or none of this frame's candidates continues it: the strongest candidate that could start
-        # a track replaces it (a track that locked onto a noise blob must not hide a target for its timeout)
-        j = int(np.argmax(az[cand]))
-        if az[cand[j]] <= z_start:
-            return
-        tr = self._track = _Track(float(sign[j]))
-        tr.add(t, bearing(j), abs(float(self._D[cand[j]])), float(az[cand[j]]), cfg.trend_window_s)
+            else:
+                tr = None
+        if tr is None:
+            # no track, or none of this frame's candidates continues it: the strongest candidate that could
+            # start a track replaces it (a track locked onto a noise blob must not hide a target for its timeout)
+            j = int(np.argmax(az[cand]))
+            if az[cand[j]] <= z_start:
+                return  # nothing to switch to: an existing track coasts
+            tr = self._track = _Track(float(sign[j]))
+            b = bearing(j)
+        tr.add(t, b, abs(float(self._D[cand[j]])), float(az[cand[j]]), cfg.trend_window_s)
 
     def _localize(self, bearing: float, sign: float) -> float:
         """The bearing of a target the wide filter places at ``bearing``: the sharpest step of its sign nearby.

@@ -303,11 +303,15 @@ def block_for(width: float, max_width: int) -> int:
     return k
 
 
+def channel_sums(a: np.ndarray) -> np.ndarray:
+    """uint16 sums of uint8 ``a`` over its last axis (the channels): exact up to 257 channels."""
+    return sum((a[..., c] for c in range(1, a.shape[-1])), a[..., 0].astype(np.uint16))
+
+
 def block_sums(image: np.ndarray, block: int) -> np.ndarray:
     """uint16 sums of ``image`` (uint8, HxW or HxWxC with H and W multiples of ``block``) over
     ``block x block`` pixel blocks and its channels: exact up to 257 pixels x channels a block."""
-    s = image.astype(np.uint16) if image.ndim == 2 else sum(
-        (image[..., c] for c in range(1, image.shape[2])), image[..., 0].astype(np.uint16))
+    s = image.astype(np.uint16) if image.ndim == 2 else channel_sums(image)
     while block > 1:
         s = s[0::2] + s[1::2]
         s = s[:, 0::2] + s[:, 1::2]
@@ -358,8 +362,9 @@ class GroundSampler:
     crop boxes in block rows and columns). ``sample(image, H)`` returns
     ``(values, mask, n_pixels)`` for one frame and its own homography (pixels
     of a moving camera that fall off the frame or behind the horizon are simply
-    absent); ``counts(H)`` the pixels per cell for that homography. Index maps are cached for the last ``H``:
-    a parked camera pays the geometry once and then ~1 sparse mat-vec/frame.
+    absent); ``counts(H)`` the pixels per cell for that homography. Index
+    maps are cached for the last ``H``: a parked camera pays the geometry once
+    and then ~1 sparse mat-vec/frame.
 
     Cost of a new ``H`` (a moving camera): the ground point of every pixel of
     the region's bounding box in float32, computed into preallocated buffers
@@ -561,7 +566,7 @@ class GroundSampler:
             pixels = crop[m.inside]  # the region's pixels only, in the order of m.cell
         if pixels.ndim == 2:  # bgr8: equal-weight channel mean (module doc), summed exactly in uint16
             scale = scale / pixels.shape[1]
-            pixels = sum((pixels[:, k] for k in range(1, pixels.shape[1])), pixels[:, 0].astype(np.uint16))
+            pixels = channel_sums(pixels)
         if m.scatter is not None:
             sums = m.scatter @ pixels
         else:
