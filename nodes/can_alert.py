@@ -41,6 +41,10 @@ class CanAlert(Node):
                                      "UNAVAILABLE", min=0.01, max=10.0),
         "fault_hold_s": Param(0.5, "FAULT_CAN_SEND (and UNAVAILABLE) held after a send failure", min=0.0, max=60.0),
         "send_timeout_s": Param(0.005, "how long one send may block on a full transmit buffer", min=0.0, max=1.0),
+        "nominal_rate_hz": Param(0.0, "expected frame rate for FAULT_RATE_LOW (0 = the highest measured over "
+                                 "a full 1 s window)", min=0.0, max=1000.0),
+        "rate_low_fraction": Param(0.7, "FAULT_RATE_LOW while the frame rate is below this fraction of the "
+                                   "nominal rate", min=0.0, max=1.0),
     }
 
     def on_start(self) -> None:
@@ -50,7 +54,8 @@ class CanAlert(Node):
         self.sender = ResilientSender(lambda: open_bus(iface, channel, bitrate),
                                       send_timeout_s=self.param("send_timeout_s"), log=self.log)
         config = AlertConfig(detection_timeout_s=self.param("detection_timeout_s"),
-                             fault_hold_s=self.param("fault_hold_s"))
+                             fault_hold_s=self.param("fault_hold_s"), nominal_rate_hz=self.param("nominal_rate_hz"),
+                             rate_low_fraction=self.param("rate_low_fraction"))
         self.logic = CanAlertLogic(codec, self._transmit, config)
         self.pub = self.create_publisher("nlos/can_status")
         self.create_subscription("nlos/detection", self.on_detection)

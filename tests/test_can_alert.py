@@ -182,6 +182,60 @@ def test_status_reports_rate_pixels_noise_and_stabilisation(codec):
                                                frame_rate=pytest.approx(30.0))
 
 
+def _feed(logic: CanAlertLogic, t0: float, t1: float, fps: float, level: AlertLevel = AlertLevel.MOTION) -> float:
+    """Detections at ``fps`` from t0 to before t1, a status frame after each; the time of the last one."""
+    t = t0
+    while t < t1 - 1e-9:
+        logic.on_detection(det(t, level), t)
+        logic.on_status_tick(t)
+        t = round(t + 1.0 / fps, 9)
+    return t - 1.0 / fps
+
+
+def test_a_camera_that_drops_frames_raises_rate_low_on_status_but_keeps_the_level(codec):
+    """30 frames/s, then 10 (frames dropped), then 30 again: FAULT_RATE_LOW on NLOS_STATUS while the
+    last second ran under 0.7 x the best full-second rate; NLOS_ALERT keeps saying MOTION throughout
+    (the frames that do arrive are seen), and the bit clears once a second of full rate has passed."""
+    rec = Recorder(codec)
+    logic = CanAlertLogic(codec, rec)
+    _feed(logic, 0.0, 2.0, 30.0)
+    assert not any(s["FAULT_RATE_LOW"] for _, s in rec.statuses())  # the first second is not judged either
+    _feed(logic, 2.0, 4.0, 10.0)
+    low = [t for t, s in rec.statuses() if s["FAULT_RATE_LOW"]]
+    assert low and 2.3 < min(low) < 2.9 and max(low) == pytest.approx(3.9)
+    _feed(logic, 4.0, 6.0, 30.0)
+    low = [t for t, s in rec.statuses() if s["FAULT_RATE_LOW"]]
+    assert 4.0 < max(low) < 4.8
+    assert not any(s["FAULT_RATE_LOW"] for t, s in rec.statuses() if t > 5.0)
+    assert {a["ALERT_LEVEL"] for _, a in rec.alerts()} == {"MOTION"}
+    assert all(s["FAULT_NO_FRAMES"] == 0 for _, s in rec.statuses())
+
+
+def test_rate_low_against_a_nominal_rate_from_the_start(codec):
+    """With nominal_rate_hz = 30 a camera that only ever delivers 15 frames/s is flagged once a second
+    has been counted; with the learnt nominal (0) it is not (15 is all it has ever done)."""
+    for nominal, expect in ((30.0, True), (0.0, False)):
+        rec = Recorder(codec)
+        logic = CanAlertLogic(codec, rec, AlertConfig(nominal_rate_hz=nominal))
+        _feed(logic, 0.0, 3.0, 15.0)
+        flagged = [t for t, s in rec.statuses() if s["FAULT_RATE_LOW"]]
+        assert bool(flagged) == expect
+        if expect:
+            assert min(flagged) >= 0.9 and max(flagged) > 2.9
+            assert logic.status(2.99).faults == Fault.RATE_LOW and logic.status(2.99).valid
+
+
+def test_a_stall_is_no_frames_not_rate_low_and_a_new_time_base_is_counted_afresh(codec):
+    rec = Recorder(codec)
+    logic = CanAlertLogic(codec, rec)
+    last = _feed(logic, 0.0, 2.0, 30.0)
+    logic.on_status_tick(last + 1.0)  # nothing for a second: blind, said as NO_FRAMES
+    _, status = rec.statuses()[-1]
+    assert status["FAULT_NO_FRAMES"] == 1 and status["FAULT_RATE_LOW"] == 0
+    _feed(logic, 0.0, 2.0, 30.0)  # stamps start again at 0 (another drive): no rate from the old ones
+    assert all(s["FAULT_RATE_LOW"] == 0 for _, s in rec.statuses()[-55:])
+
+
 def test_clear_only_ever_follows_a_fresh_valid_clear_detection(codec):
     """Random streams of good, invalid, faulted and missing detections, with send failures."""
     rng = random.Random(7)

@@ -30,6 +30,13 @@ Rules (shared/spec/can-alerts.md):
   a clock of its own, so two replays give identical frames and stamps.
 - COUNTER advances once per frame that went out (per message); a frame that
   failed is dropped, not queued.
+- FAULT_RATE_LOW is set on NLOS_STATUS while frames arrive (not stale) but the
+  frame rate over a full ``rate_window_s`` is below ``rate_low_fraction`` of
+  the nominal rate: ``nominal_rate_hz``, or, if that is 0, the highest rate
+  measured over a full window since the start (a camera that delivered 30
+  frames/s and now delivers 12 is dropping frames). It is a diagnosis, not
+  blindness: NLOS_ALERT keeps the detector's level, since every frame that
+  does arrive is still seen.
 """
 
 from __future__ import annotations
@@ -59,6 +66,8 @@ class AlertConfig:
     detection_timeout_s: float = 0.3  # older detection -> UNAVAILABLE + FAULT_NO_FRAMES (or FRAME_GAPS spacings)
     fault_hold_s: float = 0.5  # FAULT_CAN_SEND stays set this long after the last failure
     rate_window_s: float = 1.0  # FRAME_RATE is measured over this window
+    nominal_rate_hz: float = 0.0  # expected frame rate (0: the highest measured over a full window)
+    rate_low_fraction: float = 0.7  # FAULT_RATE_LOW below this fraction of the nominal rate
 
 
 def _finite(value: float, default: float = 0.0) -> float:
@@ -84,6 +93,8 @@ class CanAlertLogic:
         self._det_arrival = -math.inf
         self._stamps: deque[float] = deque()
         self._spacings: deque[float] = deque(maxlen=9)  # between the last detections' stamps
+        self._best_rate = 0.0  # highest frame rate measured over a full window
+        self._first_stamp: float | None = None  # of the first frame counted
         self._fault_until = -math.inf
         self._unreported = {ALERT: False, STATUS: False}  # a failure not yet told on this message
         self._tried_level: AlertLevel | None = None  # level of the last NLOS_ALERT attempted
@@ -96,12 +107,19 @@ class CanAlertLogic:
         """Take a detection; send NLOS_ALERT at once if the level changes."""
         if self._det is not None and det.stamp > self._det.stamp:
             self._spacings.append(det.stamp - self._det.stamp)
+        if self._stamps and det.stamp < self._stamps[-1]:  # time went back (a new drive): count afresh
+            self._stamps.clear()
+            self._first_stamp = None
         self._det = det
         self._det_arrival = now
         if not det.faults & Fault.NO_FRAMES:  # a silent camera's placeholder is not a processed frame
             self._stamps.append(det.stamp)
+            if self._first_stamp is None:
+                self._first_stamp = det.stamp
         while self._stamps and self._stamps[0] < det.stamp - self.config.rate_window_s:
             self._stamps.popleft()
+        if self._window_full():
+            self._best_rate = max(self._best_rate, self.frame_rate(now))
         if self.assess(now, ALERT)[0] != self._tried_level:
             self._send_alert(now)
 
@@ -137,9 +155,11 @@ class CanAlertLogic:
             faults |= Fault(int(det.faults))
             if self._stale(now):
                 faults |= Fault.NO_FRAMES
+            elif self._rate_low(now):
+                faults |= Fault.RATE_LOW
         if now < self._fault_until or self._unreported[message]:
             faults |= Fault.CAN_SEND
-        if det is None or not det.valid or faults:
+        if det is None or not det.valid or faults & ~Fault.RATE_LOW:  # a low rate is not blindness
             return AlertLevel.UNAVAILABLE, faults
         return AlertLevel(int(det.level)), faults
 
@@ -149,6 +169,14 @@ class CanAlertLogic:
             return 0.0
         span = self._stamps[-1] - self._stamps[0]
         return (len(self._stamps) - 1) / span if span > 0 else 0.0
+
+    def _window_full(self) -> bool:
+        """Frames have been counted for (nearly) a whole rate window: FRAME_RATE is a measurement."""
+        return bool(self._stamps) and self._stamps[-1] - self._first_stamp >= 0.9 * self.config.rate_window_s
+
+    def _rate_low(self, now: float) -> bool:
+        nominal = self.config.nominal_rate_hz or self._best_rate
+        return nominal > 0 and self._window_full() and self.frame_rate(now) < self.config.rate_low_fraction * nominal
 
     def detection_timeout(self) -> float:
         """How old the last detection may be before the system counts as blind (s)."""
