@@ -21,13 +21,25 @@ and its bearing profiles are analysed offline:
    are as strong on the lossless, still render), and a person's response lies in
    them too: (b) and (c) gain nothing over (a), so the per-frame SNR is set by
    the signal and the video, not by the choice of linear statistic.
+3. The best any detector of D could do, on every approaching parked drive: an
+   oracle that knows the person's true bearing at every frame (and the sign of
+   their step) sums the per-frame D along it over the last w frames, 1.5, 1.0
+   and 0.5 s before emergence; the sum is divided by the spread (1.4826 MAD,
+   median over bins) of w-frame sums of D on the drive's empty twin (same
+   camera and video), so the temporal correlation of the noise is counted. A
+   real detector does not know the trajectory: it searches bearings and
+   speeds, so it needs about 4 where the oracle needs 1. Where the oracle is
+   below 4 no detector of D can flag the person that early. (The moving drives
+   are left out: as the region grows, D's mean drifts on the empty drive, and
+   its spread is no null for them.)
 
-    python bench/detection_snr.py [--empty parked_empty ...] [--drives parked_approach ...]
+    python bench/detection_snr.py [--empty parked_empty ...] [--drives parked_approach ...] [--oracle NAME:EMPTY ...]
 """
 
 from __future__ import annotations
 
 import argparse
+import functools
 import math
 from pathlib import Path
 
@@ -40,8 +52,17 @@ from vehicle_nlos.replay import replay
 ROOT = Path(__file__).resolve().parents[1]
 MODES = 3
 LEADS = (1.0, 0.5)
+ORACLE_LEADS = (1.5, 1.0, 0.5)
+ORACLE_WINDOWS = (1, 10, 20, 40)  # frames summed along the true trajectory
+ORACLE_DRIVES = ("parked_approach:parked_empty", "parked_approach_bright:parked_empty",
+                 "parked_approach_far_lane:parked_empty", "parked_approach_fast:parked_empty",
+                 "parked_approach_lossless:parked_empty", "parked_approach_slow_near:parked_empty",
+                 "parked_two_people:parked_empty", "parked_cheap_camera_approach:parked_cheap_camera_empty",
+                 "parked_clouds_approach:parked_clouds_empty",
+                 "parked_heavy_compression_approach:parked_heavy_compression_empty")
 
 
+@functools.cache
 def profiles(name: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(stamps, bearings, x) of the drive's valid profiles."""
     res = replay(ROOT / "sim_data" / name / "drive.yaml")
@@ -97,17 +118,47 @@ class Tests:
         return [f(a) / s for f, a, s in zip((self._raw, self._projected, self._white), (D, D, C), self.scales)]
 
 
+def first_person(truth: drive_format.Truth) -> tuple[float, np.ndarray, np.ndarray]:
+    """(t_emerge, row times, row bearings) of the first person to emerge."""
+    person = min((p for p in truth.people if p.get("t_emerge") is not None), key=lambda p: p["t_emerge"])
+    return (float(person["t_emerge"]), np.array([r["t"] for r in person["rows"]]),
+            np.array([r["bearing"] for r in person["rows"]]))
+
+
 def snr_at_truth(t: np.ndarray, bearings: np.ndarray, z: np.ndarray, truth: drive_format.Truth) -> dict:
     """|z| at the true bearing (strongest of +-2 bins, mean over +-0.1 s), LEADS s before the first emergence."""
-    person = min((p for p in truth.people if p.get("t_emerge") is not None), key=lambda p: p["t_emerge"])
-    tt = np.array([r["t"] for r in person["rows"]])
-    bb = np.array([r["bearing"] for r in person["rows"]])
+    te, tt, bb = first_person(truth)
     out = {}
     for lead in LEADS:
-        sel = np.abs(t - (person["t_emerge"] - lead)) <= 0.1
+        sel = np.abs(t - (te - lead)) <= 0.1
         if sel.any():
-            j = int(np.argmin(np.abs(bearings - np.interp(person["t_emerge"] - lead, tt, bb))))
+            j = int(np.argmin(np.abs(bearings - np.interp(te - lead, tt, bb))))
             out[lead] = float(np.mean(np.abs(z[sel, max(j - 2, 0):j + 3]).max(axis=1)))
+    return out
+
+
+def window_sums(D: np.ndarray, w: int) -> np.ndarray:
+    """Sums of w consecutive rows of D (frames), every start."""
+    cs = np.concatenate([np.zeros((1, D.shape[1])), np.cumsum(D, axis=0)])
+    return cs[w:] - cs[:-w]
+
+
+def null_sum_spread(D_empty: np.ndarray, w: int) -> float:
+    """Robust spread of w-frame sums of D at a fixed bin under "nobody there" (median over bins)."""
+    S = window_sums(D_empty - np.median(D_empty, axis=0), w)
+    return float(np.median(1.4826 * np.median(np.abs(S - np.median(S, axis=0)), axis=0)))
+
+
+def oracle_snr(t: np.ndarray, bearings: np.ndarray, D: np.ndarray, truth: drive_format.Truth,
+               spreads: dict[int, float]) -> dict[float, list[float]]:
+    """Per lead: |sum of D along the true bearing over the last w frames| / its null spread, per window w."""
+    te, tt, bb = first_person(truth)
+    along = np.array([np.interp(np.interp(ti, tt, bb), bearings, Di) for ti, Di in zip(t, D)])
+    out = {}
+    for lead in ORACLE_LEADS:
+        k = int(np.searchsorted(t, te - lead, side="right"))  # frames up to te - lead
+        out[lead] = [abs(float(along[max(k - w, 0):k].sum())) / spreads[w] if k >= w else math.nan
+                     for w in ORACLE_WINDOWS]
     return out
 
 
@@ -117,6 +168,8 @@ def main() -> None:
                                                    "parked_heavy_compression_empty"])
     ap.add_argument("--drives", nargs="+", default=["parked_approach", "parked_approach_lossless",
                                                     "parked_approach_fast", "parked_two_people"])
+    ap.add_argument("--oracle", nargs="*", default=list(ORACLE_DRIVES), metavar="NAME:EMPTY",
+                    help="approaching drive and its empty twin for the trajectory oracle (none: skip it)")
     args = ap.parse_args()
 
     print("null noise of the step statistic D (grey levels, median over bearing bins of its spread in time):")
@@ -132,6 +185,19 @@ def main() -> None:
         per_test = [snr_at_truth(t, b, z, truth) for z in tests.snr(x)]
         cells = "   ".join(f"-{lead:.1f} s: " + " / ".join(f"{r[lead]:4.1f}" for r in per_test) for lead in per_test[0])
         print(f"{name:34s} {cells}")
+
+    if args.oracle:
+        print(f"\noracle SNR: D summed along the TRUE bearing over the last {'/'.join(map(str, ORACLE_WINDOWS))} frames, "
+              "over its null spread on the empty twin (a searching detector needs ~4)")
+        for pair in args.oracle:
+            name, _, empty_name = pair.partition(":")
+            _, be, xe = profiles(empty_name or "parked_empty")
+            spreads = {w: null_sum_spread(step_statistic(xe, be), w) for w in ORACLE_WINDOWS}
+            t, b, x = profiles(name)
+            truth = drive_format.load_truth(ROOT / "sim_data" / name / "truth.json")
+            snr = oracle_snr(t, b, step_statistic(x, b), truth, spreads)
+            cells = "   ".join(f"-{lead:.1f} s: " + " ".join(f"{v:4.1f}" for v in vals) for lead, vals in snr.items())
+            print(f"{name:34s} {cells}")
 
 
 if __name__ == "__main__":
