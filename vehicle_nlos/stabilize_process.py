@@ -44,6 +44,7 @@ import cv2
 import numpy as np
 
 from vehicle_nlos.geometry import GroundSampler, PixelMaps
+from vehicle_nlos.heap import keep_freed_memory
 from vehicle_nlos.stabilize import StabConfig, StabResult, Stabilizer
 
 SLOTS = 3  # frames in flight: the replay has two outstanding (the one delivered, the one looked ahead)
@@ -275,6 +276,7 @@ def main(argv: list[str]) -> int:
     over, and OpenCV's pool could only take the other from the caller's work (measured on the
     960x540 bench drive: 12% less CPU in this process, replay 9-23% faster, latency unchanged)."""
     cv2.setNumThreads(1)
+    keep_freed_memory()
     try:
         _serve(Connection(int(argv[0])), int(argv[1]))
     except (EOFError, BrokenPipeError, KeyboardInterrupt):

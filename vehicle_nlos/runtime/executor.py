@@ -60,6 +60,7 @@ from typing import TYPE_CHECKING, Any, ClassVar
 
 from vehicle_nlos import topics as topic_table
 from vehicle_nlos.errors import LaunchError, TopicError
+from vehicle_nlos.heap import keep_freed_memory
 from vehicle_nlos.runtime import registry
 from vehicle_nlos.runtime.monitor import RateMonitor, TopicStats
 from vehicle_nlos.runtime.names import expand
@@ -120,6 +121,7 @@ class Executor:
     live: ClassVar[bool] = False  # wall-clock time (threads), not a clock the sources' stamps drive
 
     def __init__(self, monitor_clock: Callable[[], float]) -> None:
+        keep_freed_memory()  # the per-frame arrays' pages are reused, not faulted in again (vehicle_nlos/heap.py)
         self._entries: dict[str, _Entry] = {}
         self._slots: dict[str, _Slot] = {}
         self._slot_of: dict[Node, _Slot] = {}
