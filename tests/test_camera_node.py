@@ -265,6 +265,14 @@ def test_a_bad_fourcc_names_its_parameter():
     assert err.value.key == "fourcc" and err.value.file == "params/cam.yaml" and "4 characters" in str(err.value)
 
 
+def test_a_board_socket_typo_is_a_parameter_error_not_a_missing_camera():
+    """It was retried for ever as if the device were not attached (wait_for_device)."""
+    with pytest.raises(ParameterError) as err:
+        CameraIngest("camera_ingest", params={"source": "depthai", "board_socket": "CAM_Z", "wait_for_device": True},
+                     param_sources={"board_socket": "params/cam.yaml"})
+    assert err.value.key == "board_socket" and err.value.file == "params/cam.yaml" and "CAM_A" in str(err.value)
+
+
 def test_parameter_file_and_registry():
     params = load_param_file(registry_root() / "launch/params/camera_ingest.yaml")["camera_ingest"]
     assert set(params) == set(CameraIngest.PARAMS)

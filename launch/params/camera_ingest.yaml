@@ -18,7 +18,7 @@ camera_ingest:
     width: 1280
     height: 720
     fourcc: MJPG               # v4l2 pixel format
-    board_socket: CAM_A        # depthai
+    board_socket: CAM_A        # depthai: AUTO or CAM_A .. CAM_J
     # locked by default: auto exposure / white balance move the floor by far more than the 0.1% signal
     auto_exposure: false
     exposure_us: 10000         # 10 ms: a whole number of 100 Hz (50 Hz mains) flicker periods
