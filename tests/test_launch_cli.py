@@ -63,14 +63,16 @@ def test_print_nodes_with_overrides():
                          text=True, timeout=30)
     assert out.returncode == 0, out.stderr
     assert "/camera  (nlos_test/fake_camera)" in out.stdout and "/reporter  (nlos_test/reporter, respawn)" in out.stdout
-    assert "fps: '12'" in out.stdout and "seed: '5'" in out.stdout
+    # the values the nodes resolved (typed as declared), defaults included and marked
+    assert "    fps: 12.0\n" in out.stdout and "    seed: 5\n" in out.stdout
+    assert "    alpha: 0.2  (default)" in out.stdout and "    size: [24, 32]  (default)" in out.stdout
 
 
 def test_print_validates_and_assignments_may_follow_options():
     """--print once printed an ill-typed parameter with status 0, and an assignment after an
     option (FILE --print a:=b) was 'unrecognized arguments'."""
     out = subprocess.run([*RUNNER, "launch", GRAPH, "--print", "fps:=12"], capture_output=True, text=True, timeout=30)
-    assert out.returncode == 0 and "fps: '12'" in out.stdout, out.stderr
+    assert out.returncode == 0 and "fps: 12.0" in out.stdout, out.stderr
     out = subprocess.run([*RUNNER, "launch", GRAPH, "--print", "camera.fps:=fast"], capture_output=True, text=True,
                          timeout=30)
     assert out.returncode == 2 and "bad value for parameter 'fps'" in out.stderr and not out.stdout

@@ -38,11 +38,12 @@ def run(args: argparse.Namespace) -> int:
     launch_args, overrides = parse_assignments(args.assignments)
     specs = apply_overrides(load_launch(args.file, launch_args), overrides)
     if args.print_nodes:
-        build(specs, DeterministicExecutor())  # validates every node's parameters (nothing starts)
-        for s in specs:
+        nodes = build(specs, DeterministicExecutor())  # validates every node's parameters (nothing starts)
+        for s, node in zip(specs, nodes):
             print(f"{s.fqn}  ({s.pkg}/{s.exec}{', respawn' if s.respawn else ''})")
-            for key, value in sorted(s.params.items()):
-                print(f"    {key}: {value!r}")
+            for key, value in sorted(node.params.items()):  # as the node resolved them: defaults included
+                default = "" if key in s.params else "  (default)"
+                print(f"    {key}: {value!r}{default}")
             for src, dst in s.remaps:
                 print(f"    remap {src} -> {dst}")
         return 0
