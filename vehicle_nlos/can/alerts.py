@@ -15,7 +15,8 @@ Rules (shared/spec/can-alerts.md):
   larger of ``detection_timeout_s`` and `FRAME_GAPS` times the shortest of the
   recent frame spacings, the nominal period: a 3 fps drive's frames are 0.33 s
   apart, and between them the system is not blind, while a stalling camera's
-  gaps do not lengthen it), when it is invalid or carries any fault bit, and while
+  gaps do not lengthen it), when it is invalid or carries any fault bit (but
+  FAULT_RATE_LOW, below), and while
   a CAN send fault is active. A send failure is reported on the next
   frame that does go out (FAULT_CAN_SEND, level UNAVAILABLE) and held for
   ``fault_hold_s`` after the last failure, so a consumer sees it.
