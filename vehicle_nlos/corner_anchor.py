@@ -49,6 +49,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from vehicle_nlos.stats import median
+
 
 @dataclass(frozen=True, slots=True)
 class CornerMeasurement:
@@ -95,7 +97,7 @@ def _edge_points(img: np.ndarray, starts: np.ndarray, dirs: np.ndarray, length: 
     signs = signs.copy()
     for e in [e for e, sign in enumerate(signs.tolist()) if sign == 0]:
         ge = g[e][inside[e]]
-        signs[e] = float(np.sign(np.median(ge[np.arange(len(ge)), np.argmax(np.abs(ge), axis=1)]))) or 1.0
+        signs[e] = float(np.sign(median(ge[np.arange(len(ge)), np.argmax(np.abs(ge), axis=1)]))) or 1.0
     g *= signs[:, None, None]
     i = np.argmax(g[..., 1:-1], axis=2) + 1
     at = (np.arange(E * K) * (S - 2)).reshape(E, K) + i  # the peak's index in g.ravel()
@@ -137,12 +139,6 @@ def _fit_lines(pts: np.ndarray, valid: np.ndarray, min_inliers: float) -> tuple[
     return pts[:, 0, :] + np.einsum("ek,eki->ei", w, d) / n[:, None], u
 
 
-def _median(x: np.ndarray) -> float:
-    """np.median of a 1-D array, without its overhead (it is asked for twice a frame)."""
-    s = np.sort(x)
-    return 0.5 * float(s[(len(s) - 1) // 2] + s[len(s) // 2])
-
-
 def _intersect(p1: np.ndarray, d1: np.ndarray, p2: np.ndarray, d2: np.ndarray) -> np.ndarray | None:
     det = float(d2[0] * d1[1] - d1[0] * d2[1])  # of [d1, -d2]
     if abs(det) < 0.3:  # the two edges within ~17 deg of parallel: no sharp intersection
@@ -180,7 +176,7 @@ def measure_corner(img: np.ndarray, predicted: np.ndarray, wall_dir: np.ndarray,
         pts, step, valid, found = edges
         if valid.sum(axis=1).min() < min(min_points, length - 3):
             return None
-        if min(_median(b[v]) for b, v in zip(step, valid)) < min_step:
+        if min(median(b[v]) for b, v in zip(step, valid)) < min_step:
             return None
         fit = _fit_lines(pts, valid, min_inliers)
         if fit is None:

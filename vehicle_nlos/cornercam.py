@@ -88,6 +88,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from vehicle_nlos.geometry import HALF_PI, psi_bin_centres
+from vehicle_nlos.stats import median
 
 CHI2_1_MEDIAN = 0.45493642311957283  # median of a chi-square variable with 1 degree of freedom
 QUANTISATION_VAR = 1.0 / 12.0  # an 8-bit pixel's rounding noise: no camera's noise variance is below it
@@ -292,7 +293,7 @@ class CornerInference:
         wi, ci, col = wi[usable], ci[usable], col[usable]
         d = values.ravel()[idx[usable]] - s[col] / ci  # the model depends on psi only: the bin mean removes it
         # E[w d^2] = lambda (1 - w / c): the bin mean contains the cell itself
-        lam_t = float(np.median(wi * d * d / (1.0 - wi / ci))) / CHI2_1_MEDIAN
+        lam_t = median(wi * d * d / (1.0 - wi / ci)) / CHI2_1_MEDIAN
         if not (lam_t > 0 and math.isfinite(lam_t)):
             return
         # running mean of the first estimates, then an exponential average (no weight stuck on frame 1)
@@ -335,7 +336,7 @@ class CornerInference:
             step = np.maximum(a, 1.0 / (n + 1.0))
             # deviation from the group's running mean (what stays is not noise), made unbiased
             q = ch * (d - mean) ** 2 / (1.0 + np.maximum(1.0 / np.maximum(n, 1.0), a / (2.0 - a)))
-            pooled.append(float(np.median(q[n > 0])) / CHI2_1_MEDIAN if np.any(n > 0) else math.nan)
+            pooled.append(median(q[n > 0]) / CHI2_1_MEDIAN if np.any(n > 0) else math.nan)
             q = np.where(n >= 10, np.minimum(q, 9.0 * old), q)
             seen = n > 0  # the first frame of a group only starts its mean
             self._q[k][has] = np.where(seen, old + step * (q - old), old)
@@ -408,7 +409,7 @@ class CornerInference:
         step = max(a, 1.0 / self._zn)
         if self._zn > 1:  # deviation from the running mean of the previous frames, made unbiased
             inflation = 1.0 + max(1.0 / (self._zn - 1), a / (2.0 - a))
-            pooled_t = float(np.median((z - self._z1) ** 2)) / CHI2_1_MEDIAN / inflation
+            pooled_t = median((z - self._z1) ** 2) / CHI2_1_MEDIAN / inflation
             self._zz_pooled = pooled_t if self._zn == 2 else self._zz_pooled + step * (pooled_t - self._zz_pooled)
         if self._zn > 10:
             lim = 3.0 * np.sqrt(self._scale2())

@@ -153,6 +153,7 @@ from scipy.special import ndtr, ndtri
 
 from vehicle_nlos.errors import ParameterError
 from vehicle_nlos.msgs import AlertLevel, BearingProfile, Detection, Fault, StabState
+from vehicle_nlos.stats import median
 
 _MAD_TO_SIGMA = 1.0 / 0.6744897501960817  # median |N(0,1)| = 0.6745
 _CLIP = 2.5  # per-bin null variance: T^2 is winsorised at (2.5 x the current scale)^2 ...
@@ -285,7 +286,7 @@ class _NullScale:
         """(per-bin scale before this frame, this frame's cross-bin robust spread)."""
         self.n += 1
         alpha = max(min(1.0, dt / self.tau), 1.0 / self.n)
-        inst = np.maximum(np.median(np.abs(T), axis=-1) * _MAD_TO_SIGMA, 1e-12)
+        inst = max(median(np.abs(T)) * _MAD_TO_SIGMA, 1e-12)
         lg = np.log(inst)
         self.log_global = lg if self.log_global is None else self.log_global + alpha * (lg - self.log_global)
         if self.var is None:
@@ -352,7 +353,7 @@ class _Track:
         a = np.asarray(self.hist)
         t = a[:, 0] - a[-1, 0]
         w = a[:, 3]
-        dt = float(np.median(np.diff(a[:, 0])))
+        dt = median(np.diff(a[:, 0]))
         factor = math.sqrt(max(1.0, 2.0 * tau / max(dt, 1e-6)))
         return _line_fit(t, a[:, 1], w, factor), _line_fit(t, a[:, 2], w, factor)
 
@@ -416,7 +417,7 @@ class Detector:
         (over all N bins until enough frames were seen)."""
         n = 1 if self._bearings is None else len(self._bearings)
         if len(self._maxima) >= _MIN_MAXIMA:
-            m = float(np.median(self._maxima))
+            m = median(np.fromiter(self._maxima, float, len(self._maxima)))
             inside = 2.0 * float(ndtr(m)) - 1.0
             if 0.0 < inside < 1.0:
                 n = min(n, max(1.0, math.log(0.5) / math.log(inside)))
@@ -482,13 +483,13 @@ class Detector:
             self._m = self._m + gain * (x - self._m)
             self._P = (1.0 - gain) * self._P
         self._last_t = t
-        bin_deg = float(np.median(np.diff(self._bearings)))
+        bin_deg = median(np.diff(self._bearings))
         settling = not lasted(self._filter_t0, t, _SETTLE * cfg.integration_s)
         if not settling:
             scale_x, inst_x = self._null_x.update(self._m / np.sqrt(self._P), dt)
             # a bin far noisier than its peers (the wall edge, the prior's ends) would carry its noise
             # into every step across it: leave it out of the matched filter
-            self._reliable = scale_x <= _UNRELIABLE * float(np.median(scale_x))
+            self._reliable = scale_x <= _UNRELIABLE * median(scale_x)
         x_used = np.where(self._reliable, self._m, 0.0) if self._reliable is not None else self._m
         self._reach = round(cfg.match_guard_deg / bin_deg) + max(1, round(cfg.match_window_deg / bin_deg)) // 2
         self._D = D = step_filter(x_used, math.radians(bin_deg), round(cfg.match_guard_deg / bin_deg),

@@ -180,6 +180,7 @@ from vehicle_nlos import msgs
 from vehicle_nlos.corner_anchor import AnchorFilter, ground_jacobian, jacobian_entries, measure_corner
 from vehicle_nlos.errors import GeometryError, ParameterError
 from vehicle_nlos.geometry import block_for
+from vehicle_nlos.stats import median
 
 StabState = msgs.StabState
 
@@ -326,7 +327,7 @@ def _match_gain(ref: np.ndarray, img: np.ndarray, pts: np.ndarray) -> np.ndarray
     num = img.ravel().take(idx).sum(axis=1, dtype=np.float64)  # integer sums: exact in any order
     den = ref.ravel().take(idx).sum(axis=1, dtype=np.float64)
     ok = (den > 0) & (ref.ravel().take(centre) > 0)
-    gain = float(np.median(num[ok] / den[ok])) if ok.sum() >= 8 else 1.0
+    gain = median(num[ok] / den[ok]) if ok.sum() >= 8 else 1.0
     return ref if abs(gain - 1.0) < 0.002 else cv2.convertScaleAbs(ref, alpha=gain)
 
 
