@@ -178,7 +178,8 @@ def main() -> None:
         print(f"  {name:34s} {float(np.median(step_statistic(x, b).std(axis=0))):.3f}")
     _, b, x_empty = empty[args.empty[0]]
     tests = Tests(b, x_empty)
-    print(f"\nper-frame SNR at the true bearing, nulls from {args.empty[0]}: D / D without the modes / whitened step in C")
+    print(f"\nper-frame SNR at the true bearing, nulls from {args.empty[0]}: "
+          "D / D without the modes / whitened step in C")
     for name in args.drives:
         t, b, x = profiles(name)
         truth = drive_format.load_truth(ROOT / "sim_data" / name / "truth.json")
@@ -187,8 +188,9 @@ def main() -> None:
         print(f"{name:34s} {cells}")
 
     if args.oracle:
-        print(f"\noracle SNR: D summed along the TRUE bearing over the last {'/'.join(map(str, ORACLE_WINDOWS))} frames, "
-              "over its null spread on the empty twin (a searching detector needs ~4)")
+        windows = "/".join(map(str, ORACLE_WINDOWS))
+        print(f"\noracle SNR: D summed along the TRUE bearing over the last {windows} frames, over its null spread "
+              "on the empty twin (a searching detector needs ~4)")
         for pair in args.oracle:
             name, _, empty_name = pair.partition(":")
             _, be, xe = profiles(empty_name or "parked_empty")
