@@ -25,6 +25,10 @@ from vehicle_nlos.geometry import is_singular
 
 FORMAT = 1
 BAG_SUFFIXES = (".bag", ".mcap", ".db3")
+# fps outside these is refused: at 0.01 frames/s a 300-frame drive is 8 h of drive time, 300 thousand alert
+# cycles (a 22 MB CAN log, 36 s) for frames the detector must call outages (> max_gap_s apart); at 1e-9 the
+# replay would not end. Above, frames would be stamped closer than the executor tells stamps apart.
+MIN_FPS, MAX_FPS = 0.1, 10_000.0
 
 
 @dataclass(slots=True)
@@ -96,8 +100,9 @@ def load(path: str | Path) -> Drive:
     if fps is None and not is_bag(video):  # a bag's frames carry their own stamps
         raise DriveFormatError("missing required key", file=path, key="fps")
     if fps is not None and (isinstance(fps, bool) or not isinstance(fps, (int, float)) or not math.isfinite(fps)
-                            or fps <= 0):
-        raise DriveFormatError(f"malformed value {fps!r}", file=path, key="fps", expected="a positive number")
+                            or not MIN_FPS <= fps <= MAX_FPS):
+        raise DriveFormatError(f"malformed value {fps!r}", file=path, key="fps",
+                               expected=f"a frame rate of {MIN_FPS:g} to {MAX_FPS:g} frames/s")
     if is_bag(video):
         if not isinstance(topic, str) or not topic:
             raise DriveFormatError("a bag needs the image topic", file=path, key="topic",
