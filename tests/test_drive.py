@@ -63,7 +63,7 @@ def test_homography_is_taken_at_any_scale_and_camera_in_common_spellings(tmp_pat
     (lambda d: d.update(fps=-1), "fps"),
     (lambda d: d.update(fps="fast"), "fps"),
     (lambda d: d.update(fps=1e-9), "fps"),  # a replay that would not end (a frame every 30 years)
-    (lambda d: d.update(fps=1e7), "fps"),
+    (lambda d: d.update(fps=5000), "fps"),  # beyond camera_ingest's fps range
     (lambda d: d.update(format=2), "format"),
     (lambda d: d.update(format=True), "format"),  # True == 1 in Python
     (lambda d: d.pop("corner"), "corner"),

@@ -27,8 +27,8 @@ FORMAT = 1
 BAG_SUFFIXES = (".bag", ".mcap", ".db3")
 # fps outside these is refused: at 0.01 frames/s a 300-frame drive is 8 h of drive time, 300 thousand alert
 # cycles (a 22 MB CAN log, 36 s) for frames the detector must call outages (> max_gap_s apart); at 1e-9 the
-# replay would not end. Above, frames would be stamped closer than the executor tells stamps apart.
-MIN_FPS, MAX_FPS = 0.1, 10_000.0
+# replay would not end.
+MIN_FPS, MAX_FPS = 0.1, 1000.0  # the camera_ingest fps parameter's range too
 
 
 @dataclass(slots=True)
