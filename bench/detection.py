@@ -29,10 +29,10 @@ ROOT = Path(__file__).resolve().parents[1]
 TARGET_LEAD_S, TARGET_MEDIAN_LEAD_S, TARGET_BEARING_DEG = 1.0, 2.0, 5.0
 
 
-
 def _at_target_lead(lead_s: float | None) -> bool:
-    """A lead that meets the issue's 1.0 s (to the log's resolution, as `evaluate.in_time` the spec's)."""
-    return lead_s is not None and lead_s >= TARGET_LEAD_S - evaluate.STAMP_TOL_S
+    """A lead that meets the issue's 1.0 s (to the log's resolution, as the spec's 0.5 s)."""
+    return lead_s is not None and evaluate.in_time(lead_s, TARGET_LEAD_S)
+
 
 def _f(value: float | None, fmt: str = "{:.2f}") -> str:
     return "-" if value is None else fmt.format(value)

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from vehicle_nlos.calibrate import write_param_file
+from vehicle_nlos.calibrate import param_file_text
 from vehicle_nlos.replay import LAUNCH_FILE, project_share
 from vehicle_nlos.runtime import DeterministicExecutor, build, load_launch
 
@@ -24,7 +24,8 @@ def test_replay_launch_builds_the_whole_graph() -> None:
 
 def test_vehicle_launch_uses_socketcan_and_the_calibration(tmp_path: Path) -> None:
     H = np.array([[0.01, 0.0, -3.0], [0.0, -0.02, 6.0], [0.0, 0.001, 1.0]])
-    cal = write_param_file(H, tmp_path / "cal.yaml")
+    cal = tmp_path / "cal.yaml"
+    cal.write_text(param_file_text(H))
     specs = load_launch(project_share() / "launch/vehicle.launch.yaml",
                         {"calibration": str(cal), "camera": "v4l2", "namespace": "front_left"})
     assert [s.exec for s in specs] == GRAPH

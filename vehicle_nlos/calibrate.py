@@ -120,13 +120,6 @@ def param_file_text(H: np.ndarray) -> str:
             + yaml.safe_dump(doc, default_flow_style=None))
 
 
-def write_param_file(H: np.ndarray, path: Path) -> Path:
-    """Write `param_file_text` to ``path`` (its folder created)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(param_file_text(H))
-    return path
-
-
 def _numbers(text: str, key: str, expected: str, count: int) -> tuple[float, ...]:
     """``text``'s ``count`` comma-separated finite numbers (a NaN or an infinity would reach
     drive.yaml as a matrix of ``.nan`` that nothing can use)."""

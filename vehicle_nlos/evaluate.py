@@ -39,11 +39,10 @@ import statistics
 from dataclasses import dataclass
 from pathlib import Path
 
-import can
-
 from vehicle_nlos.can.codec import Codec
+from vehicle_nlos.can.listen import is_data_frame, read_log
 from vehicle_nlos.drive import Truth
-from vehicle_nlos.errors import CanError, ConfigError
+from vehicle_nlos.errors import CanError
 from vehicle_nlos.msgs import AlertLevel
 
 ALERT = "NLOS_ALERT"
@@ -52,9 +51,9 @@ MAX_GAP_S = 0.2  # evaluation.md: no heartbeat gap over 0.2 s
 STAMP_TOL_S = 1e-6  # candump -L stamps have 1 us resolution: the limits hold to that
 
 
-def in_time(lead_s: float) -> bool:
-    """A lead time that meets evaluation.md's 0.5 s (to the log's resolution)."""
-    return lead_s >= LEAD_OK_S - STAMP_TOL_S
+def in_time(lead_s: float, required_s: float = LEAD_OK_S) -> bool:
+    """A lead time that meets ``required_s`` (evaluation.md's 0.5 s unless said) to the log's resolution."""
+    return lead_s >= required_s - STAMP_TOL_S
 
 
 def gap_ok(gap_s: float) -> bool:
@@ -87,26 +86,22 @@ def read_alerts(log_path: str | Path, codec: Codec | None = None) -> list[Alert]
     alert_id = codec.frame_id(ALERT)
     alerts: list[Alert] = []
     last_counter: int | None = None  # of the last frame received
-    try:
-        reader = can.LogReader(str(log_path))
-        for msg in reader:
-            if msg.arbitration_id != alert_id or msg.is_extended_id:
-                continue
-            try:
-                frame = codec.decode(msg.arbitration_id, bytes(msg.data))
-            except CanError:
-                alerts.append(Alert(msg.timestamp, AlertLevel.UNAVAILABLE, 0.0, 0.0, 0.0, crc_ok=False))
-                continue
-            s = frame.signals
-            level = AlertLevel.__members__.get(str(s["ALERT_LEVEL"]), AlertLevel.UNAVAILABLE)  # unknown: blind
-            counter_ok = frame.counter != last_counter
-            if frame.crc_ok and counter_ok:
-                last_counter = frame.counter
-            alerts.append(Alert(t=float(msg.timestamp), level=level,
-                                bearing_deg=float(s["BEARING"]), bearing_rate_dps=float(s["BEARING_RATE"]),
-                                confidence_pct=float(s["CONFIDENCE"]), crc_ok=frame.crc_ok, counter_ok=counter_ok))
-    except (OSError, ValueError) as exc:
-        raise ConfigError(f"cannot read CAN log: {exc}", file=log_path, expected="a candump -L log") from None
+    for msg in read_log(log_path):  # the package's candump parser: errors name the file and line
+        if msg.arbitration_id != alert_id or msg.is_extended_id or not is_data_frame(msg):
+            continue
+        try:
+            frame = codec.decode(msg.arbitration_id, bytes(msg.data))
+        except CanError:
+            alerts.append(Alert(msg.timestamp, AlertLevel.UNAVAILABLE, 0.0, 0.0, 0.0, crc_ok=False))
+            continue
+        s = frame.signals
+        level = AlertLevel.__members__.get(str(s["ALERT_LEVEL"]), AlertLevel.UNAVAILABLE)  # unknown: blind
+        counter_ok = frame.counter != last_counter
+        if frame.crc_ok and counter_ok:
+            last_counter = frame.counter
+        alerts.append(Alert(t=float(msg.timestamp), level=level,
+                            bearing_deg=float(s["BEARING"]), bearing_rate_dps=float(s["BEARING_RATE"]),
+                            confidence_pct=float(s["CONFIDENCE"]), crc_ok=frame.crc_ok, counter_ok=counter_ok))
     return alerts
 
 

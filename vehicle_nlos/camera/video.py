@@ -171,7 +171,8 @@ class VideoSource(Source):
                 try:
                     for vf in packet.decode():
                         push(vf.time, 1, vf)
-                        last_t = max(last_t, vf.time if vf.time is not None else last_t)
+                        if vf.time is not None:
+                            last_t = max(last_t, vf.time)
                 except av.error.FFmpegError as exc:
                     if packet.pts is not None:
                         push(packet.pts * tb, 0, f"decode error: {exc}")

@@ -55,8 +55,6 @@ def open_bus(interface: str = "", channel: str = "", bitrate: int = 0, **kwargs:
         return can.Bus(**config)
     except (can.CanInitializationError, OSError) as exc:
         raise BusUnavailable(f"cannot open CAN bus {where}: {exc}") from None
-    except CanError:
-        raise
     except (can.CanError, ValueError, ImportError, TypeError) as exc:
         if not interface and "None" in str(exc):
             raise CanError("no CAN interface configured: set the interface parameter or python-can's "

@@ -79,7 +79,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         if args.log is not None:
             for msg in read_log(args.log, on_malformed=skip):
-                if _is_data_frame(msg):
+                if is_data_frame(msg):
                     out.write(receiver.feed(msg.timestamp, msg.arbitration_id, bytes(msg.data),
                                             is_extended_id=msg.is_extended_id))
         else:
@@ -106,7 +106,7 @@ def _listen_live(args: argparse.Namespace, receiver: AlertReceiver, out: _Printe
             msg = bus.recv(timeout=poll)
             if msg is None:
                 out.write(receiver.check_timeouts(time.time()))
-            elif _is_data_frame(msg):  # arrival time: interfaces' stamps differ
+            elif is_data_frame(msg):  # arrival time: interfaces' stamps differ
                 out.write(receiver.feed(time.time(), msg.arbitration_id, bytes(msg.data),
                                         is_extended_id=msg.is_extended_id))
     except KeyboardInterrupt:
@@ -115,7 +115,8 @@ def _listen_live(args: argparse.Namespace, receiver: AlertReceiver, out: _Printe
         bus.shutdown()
 
 
-def _is_data_frame(msg: can.Message) -> bool:
+def is_data_frame(msg: can.Message) -> bool:
+    """Not an error frame nor a remote frame: one that carries a message's signals."""
     return not msg.is_error_frame and not msg.is_remote_frame
 
 
@@ -219,7 +220,7 @@ def decode_log(path: str | Path, name: str = "NLOS_ALERT", codec: Codec | None =
     frame_id = codec.frame_id(name)
     good = []
     for msg in read_log(path):
-        if msg.arbitration_id != frame_id or not _is_data_frame(msg):
+        if msg.arbitration_id != frame_id or not is_data_frame(msg):
             continue
         st = receiver.states[name]
         applied = st.applied
