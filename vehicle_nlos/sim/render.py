@@ -89,11 +89,11 @@ class Renderer:
         """World rays and floor hits: (D, t_ground (inf = no hit), X, Y)."""
         D = rays @ pose.R.astype(np.float32)
         dz = D[..., 2]
-        with np.errstate(divide="ignore"):
+        with np.errstate(divide="ignore", invalid="ignore"):  # no hit: t = inf, and inf * 0 is discarded
             tg = np.where(dz < -1e-6, -pose.c[2] / dz, np.inf).astype(np.float32)
-        fin = np.isfinite(tg)
-        X = np.where(fin, pose.c[0] + tg * D[..., 0], 0.0).astype(np.float32)
-        Y = np.where(fin, pose.c[1] + tg * D[..., 1], 0.0).astype(np.float32)
+            fin = np.isfinite(tg)
+            X = np.where(fin, pose.c[0] + tg * D[..., 0], 0.0).astype(np.float32)
+            Y = np.where(fin, pose.c[1] + tg * D[..., 1], 0.0).astype(np.float32)
         return D, tg, np.clip(X, -1e4, 1e4), np.clip(Y, -1e4, 1e4)
 
     def _footprint(self, pose: Pose, D: np.ndarray) -> np.ndarray:
