@@ -1,13 +1,21 @@
 """Detection benchmark: replay every committed sim drive through the full node graph and print
 the figures of shared/spec/evaluation.md per drive and in summary.
 
-    python bench/detection.py [sim_data/NAME ...] [--keep DIR] [--param node.key:=value ...]
+    python bench/detection.py [sim_data/NAME ...] [--keep DIR] [--param node.key:=value ...] [--reseed OFFSET]
 
 Each drive (``sim_data/<name>/drive.yaml`` with its ``truth.json``) is replayed by
 `vehicle_nlos.replay.replay` (camera_ingest -> stabilizer -> background ->
 corner_inference -> detector -> can_alert, deterministic executor) into a candump
 ``-L`` log; `vehicle_nlos.evaluate` decodes NLOS_ALERT from that log with the DBC and
 holds it against the truth. Timing is wall-clock of one run on a shared machine: noisy.
+
+``--reseed OFFSET`` scores drives the detector was not tuned on, as evaluation.md's unseen
+drives will be: every scenario of ``sim_data/scenarios`` rendered with its seed + OFFSET (new
+sensor noise, floor texture, vibration and clouds; the same motion, people and camera), cached
+with bench/throughput.py's drives (~25 s a drive the first time, two at a time). Measured with
+OFFSET 1000 (the committed drives in brackets): in time 2/14 (2/14), negatives clean 10/10 (10/10),
+bearing error median 4.5 deg (3.8), max 57 deg (7.9): parked_heavy_compression_approach's first
+APPROACHING, at 1.4 s before emergence, tracked a blob at 8-10 deg while the person was at ~65 deg.
 
 Targets (issue 6): every approaching pedestrian APPROACHING >= 1.0 s before emergence
 (median lead >= 2 s), no APPROACHING on any negative drive, bearing error at the first
@@ -44,14 +52,52 @@ def drives(args: list[str]) -> list[Path]:
     return sorted(p for p in (ROOT / "sim_data").glob("*/drive.yaml") if (p.parent / "truth.json").exists())
 
 
+def _render(scenario: Path, offset: int) -> Path:
+    """``scenario`` rendered with its seed + ``offset`` (from the bench cache when it is there)."""
+    import dataclasses
+    import hashlib
+    import shutil
+
+    from throughput import cache_dir
+
+    from vehicle_nlos.sim.scenario import load_scenario
+    from vehicle_nlos.sim.simulate import render_drive
+
+    sc = load_scenario(scenario)
+    sc = dataclasses.replace(sc, seed=sc.seed + offset)
+    folder = cache_dir() / f"reseed{offset}" / f"{scenario.stem}_seed{sc.seed}"
+    key = hashlib.sha256(scenario.read_bytes()).hexdigest()  # a changed scenario is rendered again
+    marker = folder / "scenario.sha256"
+    if not (marker.exists() and marker.read_text() == key):
+        partial = folder.with_name(folder.name + ".partial")
+        shutil.rmtree(partial, ignore_errors=True)
+        partial.parent.mkdir(parents=True, exist_ok=True)
+        render_drive(sc, partial)
+        (partial / "scenario.sha256").write_text(key)
+        shutil.rmtree(folder, ignore_errors=True)
+        partial.replace(folder)
+    return folder / "drive.yaml"
+
+
+def reseeded(offset: int) -> list[Path]:
+    """Every committed scenario rendered with its seed + ``offset``, two renders at a time."""
+    from concurrent.futures import ProcessPoolExecutor
+
+    scenarios = sorted((ROOT / "sim_data" / "scenarios").glob("*.yaml"))
+    with ProcessPoolExecutor(2) as pool:
+        return list(pool.map(_render, scenarios, [offset] * len(scenarios)))
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("drives", nargs="*", help="drive folders or drive.yaml files (default: sim_data/*)")
     ap.add_argument("--keep", type=Path, help="keep the CAN logs in this folder")
     ap.add_argument("--param", action="append", default=[], metavar="NODE.KEY:=VALUE",
                     help="parameter override for every replay, as `vehicle-nlos replay --param` (repeatable)")
+    ap.add_argument("--reseed", type=int, metavar="OFFSET",
+                    help="score every scenario rendered with its seed + OFFSET instead (held-out drives, cached)")
     args = ap.parse_args(argv)
-    paths = drives(args.drives)
+    paths = reseeded(args.reseed) if args.reseed is not None else drives(args.drives)
     if not paths:
         print("no sim drives with truth.json found", file=sys.stderr)
         return 1
@@ -60,7 +106,8 @@ def main(argv: list[str] | None = None) -> int:
 
     scores: list[evaluate.DriveScore] = []
     frames = wall = drive_time = 0.0
-    head = (f"{'drive':30s} {'kind':8s} {'t_emerge':>8s} {'1st APP':>7s} {'lead s':>6s} {'brg err':>7s} "
+    width = max(30, *(len(p.parent.name) for p in paths))
+    head = (f"{'drive':{width}s} {'kind':8s} {'t_emerge':>8s} {'1st APP':>7s} {'lead s':>6s} {'brg err':>7s} "
             f"{'FA/min':>6s} {'max gap':>7s} {'unavail':>7s} {'fps':>6s}  result")
     print(head)
     print("-" * len(head))
@@ -82,7 +129,7 @@ def main(argv: list[str] | None = None) -> int:
                 "in time (spec), short of target" if s.success else "MISSED")
         else:
             verdict = "clean" if s.success else "FALSE ALERT" if not s.clean else "GAP"
-        print(f"{name:30s} {'approach' if s.approaching else 'negative':8s} {_f(s.t_emerge):>8s} "
+        print(f"{name:{width}s} {'approach' if s.approaching else 'negative':8s} {_f(s.t_emerge):>8s} "
               f"{_f(s.t_first_approach):>7s} {_f(s.lead_s):>6s} {_f(s.bearing_error_deg, '{:.1f}'):>7s} "
               f"{_f(s.false_alerts_per_min, '{:.1f}'):>6s} {s.max_gap_s:7.3f} {s.frac_unavailable:7.2f} "
               f"{truth.frames / dt:6.1f}  {verdict}")
