@@ -12,14 +12,17 @@ holds it against the truth. Timing is wall-clock of one run on a shared machine:
 ``--reseed OFFSET`` scores drives the detector was not tuned on, as evaluation.md's unseen
 drives will be: every scenario of ``sim_data/scenarios`` rendered with its seed + OFFSET (new
 sensor noise, floor texture, vibration and clouds; the same motion, people and camera), cached
-with bench/throughput.py's drives (~25 s a drive the first time, two at a time). Measured with
-OFFSET 1000 (the committed drives in brackets): in time 2/14 (2/14), negatives clean 10/10 (10/10),
-bearing error median 4.5 deg (3.8), max 57 deg (7.9): parked_heavy_compression_approach's first
-APPROACHING, at 1.4 s before emergence, tracked a blob at 8-10 deg while the person was at ~65 deg.
+with bench/throughput.py's drives (~25 s a drive the first time, two at a time). Measured (the
+committed drives: in time 2/14, negatives clean 10/10, bearing error median 3.8 / max 7.9 deg):
 
-Targets (issue 6): every approaching pedestrian APPROACHING >= 1.0 s before emergence
-(median lead >= 2 s), no APPROACHING on any negative drive, bearing error at the first
-alert < 5 deg, no heartbeat gap > 0.2 s.
+- OFFSET 1000: in time 2/14, negatives 10/10, bearing error median 4.5 / max 57 deg:
+  parked_heavy_compression_approach's first APPROACHING, 1.4 s before emergence, tracked a
+  darker blob at 8-10 deg sweeping toward 0 while the person was at ~65 deg;
+- OFFSET 2000: in time 0/14, negatives 9/10, bearing error median 8.6 / max 10.3 deg:
+  moving_standing raised APPROACHING at 5.87 s on the same kind of blob (the wide filter's
+  peak at 3-5 deg, the narrow one's 12 -> 7.5 deg, amplitude growing, -11 deg/s);
+
+so the committed drives' figures are better than what unseen drives of the same kinds get.
 """
 
 from __future__ import annotations
