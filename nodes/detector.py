@@ -33,8 +33,8 @@ class Detector(Node):
         "max_gap_s": Param(_D.max_gap_s, "a longer gap between profiles is an outage (s)", min=0.01, max=60.0),
         "integration_s": Param(_D.integration_s, "Kalman random-walk time constant per bearing bin (s)",
                                min=0.005, max=10.0),
-        "match_guard_deg": Param(_D.match_guard_deg, "matched filter: half-width of the target lobe it expects (deg)",
-                                 min=0.0, max=45.0),
+        "match_guard_deg": Param(_D.match_guard_deg, "matched filter: half-width of the target lobe it expects "
+                                 "(deg); a lobe peaking this close to the wall starts no track", min=0.0, max=45.0),
         "match_window_deg": Param(_D.match_window_deg, "matched filter: width of the floor-brightness averages "
                                   "either side (deg)", min=0.5, max=90.0),
         "null_time_constant_s": Param(_D.null_time_constant_s, "time constant of the null-scale calibration (s)",

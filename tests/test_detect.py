@@ -20,7 +20,7 @@ import math
 import numpy as np
 import pytest
 
-from vehicle_nlos.detect import Detector, DetectorConfig, _Track, lasted, z_threshold
+from vehicle_nlos.detect import Detector, DetectorConfig, _Track, _wall_lobe_end, lasted, z_threshold
 from vehicle_nlos.errors import ParameterError
 from vehicle_nlos.msgs import AlertLevel, BearingProfile, Fault, StabQuality, StabState
 
@@ -168,6 +168,29 @@ def test_noise_alone_is_rarely_taken_for_an_approach():
     and declaring on either gave 10 (6 here); ``min_track_s`` 0.4 instead of 0.3 gives 3 (3 here)."""
     episodes = [approach_episodes(run(make_profiles(None, 2400, seed=seed))) for seed in range(10)]
     assert sum(episodes) <= 4, episodes
+
+
+def test_wall_lobe_end_covers_a_lobe_that_peaks_at_the_wall_and_only_the_rising_flank_of_one_beyond():
+    az = np.array([3.0, 3.2, 2.5, 1.0, 0.4, 0.6, 2.0, 0.1])
+    assert _wall_lobe_end(az, 3) == 5  # peak in bin 1, falling to bin 4; bin 5 rises again
+    assert _wall_lobe_end(np.array([0.5, 1.0, 1.5, 3.0, 1.0]), 3) == 3  # the peak is further out: bins 0-2
+    assert _wall_lobe_end(np.array([4.0, 3.0, 2.0, 1.0]), 2) == 4  # falling all the way
+    assert _wall_lobe_end(az, 0) == 0
+
+
+@pytest.mark.parametrize("where, starts", [(3.0, False), (7.0, True), (40.0, True)])
+def test_a_lobe_that_peaks_within_the_guard_of_the_wall_starts_no_track(where, starts):
+    """Within match_guard_deg of the wall the wide filter's left window lies below bearing 0, so it
+    measures a level, not a step: a lobe of z peaking there (drift near the wall's edge) starts no
+    track; the same lobe peaking just beyond the guard, or further out, does."""
+    det = Detector()
+    for p in make_profiles(None, 120, seed=3):
+        det.update(p)
+    det._track = None
+    z = -6.0 * np.exp(-0.5 * ((BEARINGS - where) / 8.0) ** 2)
+    det._zn = z.copy()
+    det._associate(4.0, z, det.cfg.exit_ratio * det.z_enter)
+    assert (det._track is not None) == starts
 
 
 def test_invalid_profiles_from_a_pipeline_still_warming_up_are_startup():

@@ -77,7 +77,17 @@ Pipeline for one profile
    the wide filter's reach, found with a narrow step filter (guard 2 bins,
    windows 6 bins) calibrated the same way, and refined to sub-bin by a
    parabola. The bearing reported is the same search around the track's fitted
-   bearing.
+   bearing. A lobe of |z| that peaks within ``match_guard_deg`` of the wall
+   neither starts nor feeds a track (it may still raise MOTION): there the wide
+   filter's left window lies wholly below bearing 0, where C is 0, so it
+   measures the level of C over the next ~30 deg, not a step. Any slow drift of
+   the low bearings shows there, such as the floor-texture residual of a moving
+   camera or compression near the wall's edge. On drives rendered with new seeds
+   (``bench/detection.py --reseed``) such lobes made two false tracks that went
+   to APPROACHING: at 7.5-12 deg, growing and sweeping toward 0, once on a
+   negative drive (moving_standing) and once 1.4 s before a person emerged at
+   65 deg. A person that close to the wall is within ~0.1-0.3 s of emerging,
+   later than any lead that counts.
 
 Approach criterion (the physics)
 --------------------------------
@@ -259,6 +269,16 @@ def _smooth_bins(v: np.ndarray, half: int) -> np.ndarray:
     i = np.arange(v.size)
     lo, hi = np.maximum(i - half, 0), np.minimum(i + half + 1, v.size)
     return (cs[hi] - cs[lo]) / (hi - lo)
+
+
+def _wall_lobe_end(az: np.ndarray, n_edge: int) -> int:
+    """End (exclusive) of the lobe of ``az`` whose peak lies among its first ``n_edge`` bins: from bin 0
+    through that peak and down its falling side (only the rising flank, when the peak is further out)."""
+    if n_edge <= 0:
+        return 0
+    peak = int(np.argmax(az[:n_edge]))
+    rises = np.flatnonzero(np.diff(az[peak:]) >= 0)
+    return peak + 1 + (int(rises[0]) if rises.size else az.size - peak - 1)
 
 
 class _NullScale:
@@ -566,11 +586,14 @@ class Detector:
 
     def _associate(self, t: float, z: np.ndarray, z_start: float) -> None:
         """Update the strongest-target track with this frame's candidates (local maxima of |z| above
-        ``track_sigma`` to feed the track, above ``z_start``, the exit level, to start one)."""
+        ``track_sigma`` to feed the track, above ``z_start``, the exit level, to start one), leaving
+        out the lobe of |z| that peaks within ``match_guard_deg`` of the wall (module doc, step 5)."""
         cfg = self.cfg
         az = np.abs(z)
-        pad = np.concatenate(([-np.inf], az, [-np.inf]))
-        is_max = (az >= pad[:-2]) & (az >= pad[2:]) & (az > min(z_start, cfg.track_sigma))
+        eligible = az.copy()
+        eligible[:_wall_lobe_end(az, int(np.searchsorted(self._bearings, cfg.match_guard_deg)))] = 0.0
+        pad = np.concatenate(([-np.inf], eligible, [-np.inf]))
+        is_max = (eligible >= pad[:-2]) & (eligible >= pad[2:]) & (eligible > min(z_start, cfg.track_sigma))
         cand = np.flatnonzero(is_max)
         tr = self._track
         if tr is not None and t - tr.last_hit > cfg.track_timeout_s:

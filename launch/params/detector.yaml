@@ -12,7 +12,8 @@ detector:
     exit_ratio: 0.75            # hysteresis: a detection is held while max|z| > 0.75 * entry threshold
     null_time_constant_s: 5.0   # running calibration of the null scale
     integration_s: 0.33         # Kalman random-walk time constant per bearing bin (thesis A.2)
-    match_guard_deg: 6.0        # matched filter (floor-brightness step across each bearing): target half-width
+    match_guard_deg: 6.0        # matched filter (floor-brightness step across each bearing): target half-width;
+                                # a lobe peaking this close to the wall measures a level, not a step: no track
     match_window_deg: 24.0      # ... and the width of the averages taken on either side of it
     # -- availability ---------------------------------------------------------------------------
     min_pixels: 10000           # fewer observation pixels: UNAVAILABLE (REGION_SMALL); the sim camera sees ~28000
