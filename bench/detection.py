@@ -20,7 +20,11 @@ drives             in time  negatives  bearing error median / max
 committed          2/14     10/10      3.8 / 7.9 deg
 ``--reseed 1000``  1/14     10/10      4.0 / 12.6 deg
 ``--reseed 2000``  0/14     10/10      7.9 / 10.3 deg
+``--reseed 3000``  0/14     9/10       5.7 / 122 deg
 =================  =======  =========  ==========================
+
+(At 3000: moving_vibration_empty's APPROACHING at 6.60 s, a weak noise track at 45-48 deg whose
+rate just passed the 2-sigma test; bearing errors over 90 deg are first alerts after emergence.)
 
 Before the detector left out lobes that peak at the wall (detect.py, step 5), two held-out drives
 went to APPROACHING on a darker blob near the wall sweeping toward 0: moving_standing_seed2122 (a
