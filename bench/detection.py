@@ -59,7 +59,11 @@ def _f(value: float | None, fmt: str = "{:.2f}") -> str:
 
 def drives(args: list[str]) -> list[Path]:
     if args:
-        return [Path(a) / "drive.yaml" if Path(a).is_dir() else Path(a) for a in args]
+        paths = [Path(a) / "drive.yaml" if Path(a).is_dir() else Path(a) for a in args]
+        for p in paths:
+            if not (p.parent / "truth.json").is_file():
+                raise SystemExit(f"{p.parent}: no truth.json next to the drive (this bench scores against it)")
+        return paths
     return sorted(p for p in (ROOT / "sim_data").glob("*/drive.yaml") if (p.parent / "truth.json").exists())
 
 
