@@ -71,27 +71,15 @@ def _render(scenario: Path, offset: int) -> Path:
     """``scenario`` rendered with its seed + ``offset`` (from the bench cache when it is there)."""
     import dataclasses
     import hashlib
-    import shutil
 
-    from throughput import cache_dir
+    from throughput import cache_dir, rendered
 
     from vehicle_nlos.sim.scenario import load_scenario
-    from vehicle_nlos.sim.simulate import render_drive
 
     sc = load_scenario(scenario)
     sc = dataclasses.replace(sc, seed=sc.seed + offset)
-    folder = cache_dir() / f"reseed{offset}" / f"{scenario.stem}_seed{sc.seed}"
-    key = hashlib.sha256(scenario.read_bytes()).hexdigest()  # a changed scenario is rendered again
-    marker = folder / "scenario.sha256"
-    if not (marker.exists() and marker.read_text() == key):
-        partial = folder.with_name(folder.name + ".partial")
-        shutil.rmtree(partial, ignore_errors=True)
-        partial.parent.mkdir(parents=True, exist_ok=True)
-        render_drive(sc, partial)
-        (partial / "scenario.sha256").write_text(key)
-        shutil.rmtree(folder, ignore_errors=True)
-        partial.replace(folder)
-    return folder / "drive.yaml"
+    key = hashlib.sha256(scenario.read_bytes()).hexdigest()[:10]  # a changed scenario is rendered again
+    return rendered(sc, cache_dir() / f"reseed{offset}" / key / f"{scenario.stem}_seed{sc.seed}")
 
 
 def reseeded(offset: int) -> list[Path]:

@@ -152,26 +152,22 @@ def native(yml: Path, size: tuple[int, int]) -> Path:
     """The drive's scenario rendered at ``size`` (W, H), from the bench cache or rendered into it now."""
     import dataclasses
     import hashlib
-    import shutil
 
-    from throughput import cache_dir
+    from throughput import cache_dir, rendered
 
     from vehicle_nlos.sim.scenario import load_scenario
-    from vehicle_nlos.sim.simulate import render_drive
 
     scenario = ROOT / "sim_data/scenarios" / f"{yml.parent.name}.yaml"
     key = hashlib.sha256(scenario.read_bytes() + f"{size[0]}x{size[1]} native v1".encode()).hexdigest()[:10]
     folder = cache_dir() / f"{yml.parent.name}_{size[0]}x{size[1]}_{key}"
-    if not (folder / "drive.yaml").exists():
-        sc = load_scenario(scenario)
-        sc = dataclasses.replace(sc, camera=dataclasses.replace(sc.camera, width=size[0], height=size[1]))
-        partial = folder.with_name(folder.name + ".partial")
-        shutil.rmtree(partial, ignore_errors=True)
-        t = time.perf_counter()
-        render_drive(sc, partial)
-        partial.replace(folder)
-        print(f"  rendered {yml.parent.name} at {size[0]}x{size[1]} into {folder} ({time.perf_counter() - t:.0f} s)")
-    return folder / "drive.yaml"
+    if (folder / "drive.yaml").exists():
+        return folder / "drive.yaml"
+    sc = load_scenario(scenario)
+    sc = dataclasses.replace(sc, camera=dataclasses.replace(sc.camera, width=size[0], height=size[1]))
+    t = time.perf_counter()
+    path = rendered(sc, folder)
+    print(f"  rendered {yml.parent.name} at {size[0]}x{size[1]} into {folder} ({time.perf_counter() - t:.0f} s)")
+    return path
 
 
 NATIVE = {"default (max_width 640)": StabConfig(), "full resolution": StabConfig(max_width=0)}

@@ -154,6 +154,23 @@ def cache_dir() -> Path:
     return base / "bench"
 
 
+def rendered(scenario, folder: Path) -> Path:
+    """The drive.yaml of `vehicle_nlos.sim.scenario.Scenario` ``scenario`` rendered into the cache folder
+    ``folder``, rendered now unless the folder has one. The render goes to a folder beside it, moved into
+    place when complete, so an interrupted one is not taken for a drive."""
+    import shutil
+
+    from vehicle_nlos.sim.simulate import render_drive
+
+    if not (folder / "drive.yaml").exists():
+        partial = folder.with_name(folder.name + ".partial")
+        shutil.rmtree(partial, ignore_errors=True)
+        partial.parent.mkdir(parents=True, exist_ok=True)
+        render_drive(scenario, partial)
+        partial.replace(folder)
+    return folder / "drive.yaml"
+
+
 def pingpong(n: int, total: int) -> list[int]:
     """Frame order 0..n-1, n-2..1, 0.. of length ``total``: no jump, no repeated frame."""
     cycle = list(range(n)) + list(range(n - 2, 0, -1))
