@@ -77,7 +77,8 @@ def test_a_node_that_raises_without_respawn_stops_and_the_rest_goes_on(caplog):
     Crasher.starts = 0
     ex = ThreadedExecutor()
     ex.add_node(FakeCamera("camera", params={"frames": 30, "fps": 200.0, "realtime": True}))
-    ex.add_node(Crasher("crasher", params={"crash_at": 2}))
+    # it raises on the first frame it sees: a crasher starved by a busy machine (keep-last 1) may see only one
+    ex.add_node(Crasher("crasher", params={"crash_at": 1}))
     res = []
     ex.add_node(Smoother("smoother"))
     ex.subscribe("/ground/residual", lambda m: res.append(m.seq))
