@@ -150,10 +150,12 @@ DELETE = object()
     ("people.0.rows.0.t", True, "people[0].rows[0].t"), ("people.0.rows.0.los", "no", "people[0].rows[0].los"),
     ("people.0.t_emerge", "soon", "people[0].t_emerge"), ("fps", "abc", "fps"), ("fps", 0, "fps"),
     ("frames", 2.5, "frames"), ("camera.1", 3, "camera[1]"),
+    ("frames", 4, "people[0].rows"), ("people.0.rows.2", DELETE, "people[0].rows"), ("camera.2", DELETE, "camera"),
     ("camera.2.image_to_ground", [[1, 0], [0, 1]], "camera[2].image_to_ground")])
 def test_truth_refuses_what_scoring_and_plots_cannot_read(tmp_path: Path, dotted: str, value, key: str) -> None:
     """Each malformed truth.json is one DriveFormatError naming the file and the key (the people
-    entries and rows were not checked: tracebacks later in spacetime, replay --out, scoring)."""
+    entries and rows were not checked: tracebacks later in spacetime, replay --out, scoring; a
+    person's rows or the homographies not one per frame: scored against the last row)."""
     import json
 
     path = tmp_path / "truth.json"

@@ -211,6 +211,14 @@ def _check_person(person: dict[str, Any], path: Path, key: str) -> None:
                                    expected="true or false")
 
 
+def _check_count(entries: list, frames: int, path: Path, key: str, what: str) -> None:
+    """One entry per frame, as the spec says: the scoring reads a person's bearing at frame
+    ``floor(t * fps)``, so a short list would score against its last row."""
+    if len(entries) != frames:
+        raise DriveFormatError(f"{len(entries)} entries", file=path, key=key,
+                               expected=f"one {what} per frame ({frames}, the file's frames)")
+
+
 def load_truth(path: str | Path) -> Truth:
     """Read and validate a truth.json (shared/spec/drive-format.md): everything the scoring and
     the space-time plot read is checked here, so a malformed file is one error naming the key,
@@ -235,8 +243,10 @@ def load_truth(path: str | Path) -> Truth:
     people = _truth_list(doc["people"], path, "people", "person")
     for i, person in enumerate(people):
         _check_person(person, path, f"people[{i}]")
+        _check_count(person["rows"], int(frames), path, f"people[{i}].rows", "row")
     camera = doc.get("camera")
     if camera is not None:
         for k, cam in enumerate(_truth_list(camera, path, "camera", "frame")):
             _matrix(cam.get("image_to_ground"), (3, 3), path, f"camera[{k}].image_to_ground")
+        _check_count(camera, int(frames), path, "camera", "homography")
     return Truth(fps=float(fps), frames=int(frames), people=people, camera=camera)
