@@ -176,11 +176,23 @@ def _corner_errors(frames, ref, H0, config: StabConfig) -> np.ndarray:
     return np.array(out)
 
 
-def test_the_anchor_holds_a_fast_approach_to_the_corner():
+def _mirrored(frames, ref):
+    """The same drive at a right-hand corner: frames flipped left to right, homographies holding the
+    reflection (drive-format.md), as the simulator's ``side: right`` renders it."""
+    w = frames[0].shape[1]
+    flip = np.array([[-1.0, 0.0, w - 1.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+    return [np.ascontiguousarray(f[:, ::-1]) for f in frames], [h @ flip for h in ref]
+
+
+@pytest.mark.parametrize("side", ["left", "right"])
+def test_the_anchor_holds_a_fast_approach_to_the_corner(side):
     """moving_fast_approach (3 m/s from 21 m): the chain's drift, 1-2 px by the time the car is near,
-    is pulled back by the anchor (frames in view, start frames 0 and 7)."""
+    is pulled back by the anchor (frames in view, start frames 0 and 7); at a right-hand corner too,
+    whose vertical edge and wall base are the mirror image (the wall runs the other way in the image)."""
     d, frames, ref = _committed("moving_fast_approach")
     frames, ref = frames[:185], ref[:185]  # the car stops at ~frame 190; the corner is in view throughout
+    if side == "right":
+        frames, ref = _mirrored(frames, ref)
     free, anchored = [], []
     for start in (0, 7):
         free.append(_corner_errors(frames[start:], ref[start:], ref[start], StabConfig(corner_anchor=False)))

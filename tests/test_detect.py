@@ -379,3 +379,38 @@ def test_approaching_sim_drive_through_the_whole_graph_is_flagged_and_held(tmp_p
     assert score.lead_s is not None and score.lead_s >= 0.3, score.lead_s
     t0 = score.t_first_approach
     assert all(a.level == A_ for a in alerts if t0 < a.t <= t0 + DetectorConfig().approach_hold_s)
+
+
+def test_a_right_hand_corner_sees_the_same_hidden_scene(tmp_path):
+    """parked_approach_right is parked_approach mirrored (the simulator's ``side: right``: a corner on the
+    right of the road, drive.yaml's homography holding the reflection). Replayed camera -> CAN it sees the
+    same hidden scene at the same bearings: once the person is strong in the profile (after emergence)
+    the two drives' bearing profiles match (1-s means: r > 0.9, and r < 0 with the bearings reversed),
+    and the person is flagged APPROACHING at their bearing. Before emergence the profiles are mostly
+    noise, which the codec makes differently for the mirrored video, so the leads differ (0.5 s, and
+    0.1 s late on the mirror): the lead is left to bench/detection.py."""
+    from pathlib import Path
+
+    from scipy.ndimage import uniform_filter1d
+
+    from vehicle_nlos import evaluate
+    from vehicle_nlos.drive import load_truth
+    from vehicle_nlos.replay import replay
+
+    root = Path(__file__).resolve().parents[1] / "sim_data"
+    profiles, t_emerge = {}, None
+    for name in ("parked_approach", "parked_approach_right"):
+        drive = root / name / "drive.yaml"
+        replay(drive, can_log=tmp_path / f"{name}.log", out=tmp_path / name)
+        truth = load_truth(drive.parent / "truth.json")
+        score = evaluate.score_drive(evaluate.read_alerts(tmp_path / f"{name}.log"), truth, name,
+                                     evaluate.load_expect(drive.parent / "truth.json"))
+        assert score.approaching and score.bearing_error_deg < 10.0, (name, score)
+        profiles[name] = np.load(tmp_path / name / "profiles.npz")
+        t_emerge = score.t_emerge
+    left, right = profiles["parked_approach"], profiles["parked_approach_right"]
+    assert np.array_equal(left["bearings_deg"], right["bearings_deg"])
+    after = left["valid"] & right["valid"] & (left["t"] > t_emerge)
+    xl, xr = (uniform_filter1d(p["x"][after], 15, axis=0) for p in (left, right))
+    assert np.corrcoef(xl.ravel(), xr.ravel())[0, 1] > 0.9
+    assert np.corrcoef(xl.ravel(), xr[:, ::-1].ravel())[0, 1] < 0.0

@@ -93,6 +93,28 @@ def test_truth_homography_maps_pixels_to_the_rendered_floor(tmp_path):
     np.testing.assert_allclose(back[:, :2] / back[:, 2:], G, atol=1e-9)
 
 
+def test_a_right_hand_corner_is_the_mirror_image(tmp_path):
+    """``side: right``: the same scene mirrored, as a camera yawed right sees a corner on the right of the
+    road; every homography holds the reflection (drive-format.md), so a pixel of the flipped frame goes
+    to the same corner-frame point as its mirror pixel did, and the people's truth is unchanged."""
+    left = load_scenario(_tiny(tmp_path, "ffv1"))
+    right = dataclasses.replace(left, side="right")
+    a = drive_format.load(render_drive(left, tmp_path / "left"))
+    b = drive_format.load(render_drive(right, tmp_path / "right"))
+    fa, fb = read_video(a.video, grey=True), read_video(b.video, grey=True)
+    assert len(fa) == len(fb) == left.frames
+    assert all(np.array_equal(x[:, ::-1], y) for x, y in zip(fa, fb))
+    ta, tb = drive_format.load_truth(a.truth_path), drive_format.load_truth(b.truth_path)
+    assert ta.people == tb.people
+    w = left.camera.width
+    pix = np.array([[10.0, 80.0, 1.0], [64.0, 60.0, 1.0], [120.0, 90.0, 1.0]])
+    mirrored = pix * [-1.0, 1.0, 1.0] + [w - 1.0, 0.0, 0.0]
+    for Ha, Hb in [(a.image_to_ground, b.image_to_ground), *((ta.homography(k), tb.homography(k)) for k in (0, 5))]:
+        assert np.linalg.det(Ha) * np.linalg.det(Hb) < 0 and Hb[2, 2] == pytest.approx(1.0)
+        ga, gb = pix @ Ha.T, mirrored @ Hb.T
+        np.testing.assert_allclose(gb[:, :2] / gb[:, 2:], ga[:, :2] / ga[:, 2:], atol=1e-9)
+
+
 def test_cli_renders_and_reports_bad_scenarios(tmp_path, capsys):
     out = tmp_path / "cli"
     assert main(["sim", str(_tiny(tmp_path)), str(out), "--frames", "2", "--quiet"]) == 0
@@ -112,6 +134,7 @@ def test_cli_renders_and_reports_bad_scenarios(tmp_path, capsys):
     ("expect: negative\ncodec: {name: vp9}\n", "codec.name"),
     ("expect: negative\nvehicle: {speed: [[0, fast]]}\n", "vehicle.speed[0]"),
     ("expect: negative\nfps: -3\n", "fps"),
+    ("expect: negative\nside: up\n", "side"),
 ])
 def test_scenario_errors_name_the_key(tmp_path, text, key):
     path = tmp_path / "s.yaml"

@@ -7,6 +7,7 @@ description: one line
 seed: 1
 duration_s: 10.0
 fps: 30.0
+side: left                     # the corner's side of the road; right: the mirror image (see below)
 camera:    {width: 640, height: 360, hfov_deg: 70, mount_height: 1.3, yaw_deg: 30, pitch_deg: 14, roll_deg: 0}
 vehicle:   {x: 2.5, y0: -5.0, speed: [[0, 0.0]]}         # [t, v] knots, v linear between
 vibration: {angle_deg: 0.02, height: 0.0005, speed_gain: 0.3}
@@ -22,6 +23,13 @@ calibration_error: {angle_deg: 0.15, height: 0.02}               # error of driv
 
 Every section and key is optional; an unknown key or a value of the wrong kind is
 a `ConfigError` naming the file and the key.
+
+``side: right`` renders the mirror image of the same scene: a corner on the right of
+the road, the camera yawed right toward it. Every frame is the left-hand frame flipped
+left to right, and every homography (the truth's and drive.yaml's) maps a pixel of the
+flipped frame to the same corner-frame point as before, so it holds the reflection
+(a negative determinant), as drive-format.md says a right-hand corner's does; the
+people's positions and bearings in the corner frame are unchanged.
 """
 
 from __future__ import annotations
@@ -43,6 +51,7 @@ from vehicle_nlos.sim.sensor import SensorSpec
 from vehicle_nlos.sim.texture import FloorSpec
 
 EXPECT = ("approach", "negative")
+SIDES = ("left", "right")
 
 
 @dataclass(frozen=True, slots=True)
@@ -61,6 +70,7 @@ class Scenario:
     duration_s: float = 10.0
     fps: float = 30.0
     description: str = ""
+    side: str = "left"  # the corner's side of the road (right: the mirror image)
     camera: CameraSpec = field(default_factory=CameraSpec)
     vehicle: VehiclePath = field(default_factory=VehiclePath)
     vibration: Vibration = field(default_factory=Vibration)
@@ -137,7 +147,7 @@ def load_scenario(path: str | Path) -> Scenario:
         raise ConfigError(f"not valid YAML: {exc}", file=file) from None
     if not isinstance(doc, dict):
         raise ConfigError("top level is not a mapping", file=file, expected="a scenario mapping")
-    known = {"name", "expect", "description", "seed", "duration_s", "fps", "camera", "vehicle", "vibration",
+    known = {"name", "expect", "description", "seed", "duration_s", "fps", "side", "camera", "vehicle", "vibration",
              "lighting", "floor", "clouds", "people", "sensor", "codec", "calibration_error"}
     for k in doc:
         if k not in known:
@@ -145,6 +155,9 @@ def load_scenario(path: str | Path) -> Scenario:
     expect = doc.get("expect")
     if expect not in EXPECT:
         raise ConfigError(f"malformed value {expect!r}", file=file, key="expect", expected=" or ".join(EXPECT))
+    side = doc.get("side", "left")
+    if side not in SIDES:
+        raise ConfigError(f"malformed value {side!r}", file=file, key="side", expected=" or ".join(SIDES))
     name = doc.get("name", file.stem)
     if not isinstance(name, str) or not name or "/" in name:
         raise ConfigError(f"malformed value {name!r}", file=file, key="name", expected="a file-name-safe string")
@@ -194,7 +207,7 @@ def load_scenario(path: str | Path) -> Scenario:
         raise ConfigError(f"width {camera.width} with H.264", file=file, key="camera.width",
                           expected="a multiple of 64 for H.264 (or codec ffv1)")
     calib = _section(doc, "calibration_error", CalibrationError, file)
-    return Scenario(name=name, expect=expect, description=str(doc.get("description", "")),
+    return Scenario(name=name, expect=expect, description=str(doc.get("description", "")), side=side,
                     seed=int(_number(doc.get("seed", 1), file, "seed", integer=True)),
                     duration_s=_number(doc.get("duration_s", 10.0), file, "duration_s", positive=True),
                     fps=_number(doc.get("fps", 30.0), file, "fps", positive=True),

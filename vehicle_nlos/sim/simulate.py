@@ -5,7 +5,9 @@ bearing ``b = atan2(-X, Y)`` (deg), distance to the corner, direct line of sight
 from the camera centre (``los``) and, as extras, the number of pixels showing the
 person; per frame the exact image-to-ground homography. ``drive.yaml`` gets the
 first frame's homography computed from a pose with a small seeded calibration
-error (``calibration_error``), as a real calibration would have.
+error (``calibration_error``), as a real calibration would have. A right-hand corner
+(``side: right``) is the left-hand drive mirrored: frames flipped, homographies
+composed with the flip (`mirror`).
 """
 
 from __future__ import annotations
@@ -45,6 +47,19 @@ def calibrated_homography(sc: Scenario, renderer: Renderer) -> np.ndarray:
     return image_to_ground(renderer.K, R, c)
 
 
+def mirror(sc: Scenario, H: np.ndarray) -> np.ndarray:
+    """``H`` (image to ground) for the scenario's side: a right-hand corner's frames are flipped left to
+    right, so its pixel ``u`` is the left-hand pixel ``W - 1 - u`` (``H`` is returned as it is for the left).
+
+    Exact, because the principal point is the image centre (`CameraSpec.K`): the flipped frame is
+    what a camera yawed right sees of the mirrored street.
+    """
+    if sc.side == "left":
+        return H
+    M = H @ np.array([[-1.0, 0.0, sc.camera.width - 1.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+    return M / M[2, 2]
+
+
 def _row(t: float, x: float, y: float, los: bool, pixels: int) -> dict:
     return {"t": round(t, 6), "x": round(x, 4), "y": round(y, 4),
             "bearing": round(math.degrees(math.atan2(-x, y)), 3), "dist": round(math.hypot(x, y), 4),
@@ -67,11 +82,13 @@ def render_drive(sc: Scenario, outdir: str | Path, progress: Progress | None = N
         for k in range(n):
             t = k / sc.fps
             frame = renderer.render(t)
-            writer.write(sensor.expose(frame.radiance, t))
+            image = sensor.expose(frame.radiance, t)
+            writer.write(np.ascontiguousarray(image[:, ::-1]) if sc.side == "right" else image)
             for i, person in enumerate(sc.scene.people):
                 x, y = person.position(t)
                 rows[i].append(_row(t, x, y, frame.person_los[i], frame.person_pixels[i]))
-            cams.append({"t": round(t, 6), "image_to_ground": frame.pose.image_to_ground(renderer.K).tolist()})
+            H = mirror(sc, frame.pose.image_to_ground(renderer.K))
+            cams.append({"t": round(t, 6), "image_to_ground": H.tolist()})
             if progress:
                 progress(k + 1, n)
     except BaseException:
@@ -92,6 +109,6 @@ def render_drive(sc: Scenario, outdir: str | Path, progress: Progress | None = N
     (outdir / "truth.json").write_text(json.dumps(truth, separators=(",", ":")) + "\n")
     cam = sc.camera
     d = drive_format.Drive(path=outdir / "drive.yaml", video=video, fps=sc.fps,
-                           image_to_ground=calibrated_homography(sc, renderer),
+                           image_to_ground=mirror(sc, calibrated_homography(sc, renderer)),
                            camera=drive_format.CameraInfo(width=cam.width, height=cam.height, K=cam.K))
     return drive_format.save(d)
