@@ -281,3 +281,38 @@ def test_the_report_says_whether_a_rate_is_low_or_high():
             mon.record("/slow", 30.0)
     rows = {line.split()[0]: line for line in mon.report().splitlines()}
     assert rows["/fast"].endswith("alive, rate HIGH") and rows["/slow"].endswith("alive, rate LOW")
+
+
+class _Quitter(Node):
+    """Cancels its timer after two calls and its subscription after three frames."""
+
+    def on_start(self) -> None:
+        self.ticks = self.images = 0
+        self.timer = self.create_timer(0.05, self.on_tick)
+        self.sub = self.create_subscription("camera/image_raw", self.on_image)
+
+    def on_tick(self) -> None:
+        self.ticks += 1
+        if self.ticks == 2:
+            self.timer.cancel()
+
+    def on_image(self, msg: Image) -> None:
+        self.images += 1
+        if self.images == 3:
+            self.sub.cancel()
+
+
+@pytest.mark.parametrize("executor", [DeterministicExecutor, ThreadedExecutor])
+def test_a_cancelled_timer_or_subscription_calls_back_no_more(executor):
+    """Timer.cancel and Subscription.cancel (rclpy's timer.cancel / destroy_subscription) on both executors:
+    0.5 s of 200 fps frames would give ten timer calls and a hundred frames (even a starved keep-last
+    subscriber sees three)."""
+    ex = executor()
+    ex.add_node(FakeCamera("camera", params={"frames": 100, "fps": 200.0, "realtime": executor is ThreadedExecutor}))
+    node = ex.add_node(_Quitter("quitter"))
+    if executor is ThreadedExecutor:
+        ex.run(until_sources_done=True, handle_signals=False)
+    else:
+        ex.run()
+    assert (node.ticks, node.images) == (2, 3)
+    assert node.sub not in node._subscriptions

@@ -271,21 +271,12 @@ class PolarGrid:
         return (self.n_rho, self.n_psi)
 
     @property
-    def psi_edges(self) -> np.ndarray:
-        return np.linspace(0.0, HALF_PI, self.n_psi + 1)
-
-    @property
     def psi_centres(self) -> np.ndarray:
         return psi_bin_centres(self.n_psi)
 
     @property
     def rho_edges(self) -> np.ndarray:
         return np.linspace(self.region.rho_min, self.region.rho_max, self.n_rho + 1)
-
-    @property
-    def rho_centres(self) -> np.ndarray:
-        e = self.rho_edges
-        return (e[:-1] + e[1:]) / 2
 
     def cell_index(self, psi: np.ndarray, rho: np.ndarray, *, inside: bool = False) -> np.ndarray:
         """Flat cell index (``intp``, row-major ``rho_bin * n_psi + psi_bin``) of each point; -1 outside the region.
