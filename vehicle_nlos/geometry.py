@@ -274,10 +274,6 @@ class PolarGrid:
     def psi_centres(self) -> np.ndarray:
         return psi_bin_centres(self.n_psi)
 
-    @property
-    def rho_edges(self) -> np.ndarray:
-        return np.linspace(self.region.rho_min, self.region.rho_max, self.n_rho + 1)
-
     def cell_index(self, psi: np.ndarray, rho: np.ndarray, *, inside: bool = False) -> np.ndarray:
         """Flat cell index (``intp``, row-major ``rho_bin * n_psi + psi_bin``) of each point; -1 outside the region.
 
