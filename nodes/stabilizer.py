@@ -129,7 +129,6 @@ class Stabilizer(Node):
         self.config = StabConfig.from_params({name: self.param(name) for name in _TRACKING})
         self.tracker: Tracker | TrackerProcess | None = None
         self.sampler: GroundSampler | None = None
-        self.broken = ""  # why the region cannot be sampled (then every patch is invalid)
         self.frames = 0
         # frames looked ahead, not yet delivered, and whether the tracker process has them (not those
         # before the first valid frame: there was no tracker yet, though there may be one by their delivery)
@@ -165,7 +164,6 @@ class Stabilizer(Node):
             block = block_for(shape[1], self.param("sample_max_width"))
             self.sampler = GroundSampler(self.region, shape, self.H0, block=block)
         except GeometryError as exc:
-            self.broken = str(exc)
             self.log.error("observation region unusable, every ground patch is invalid: %s", exc)
         if self.process is not None:
             self.process.setup(self.H0, shape, self.config, self.sampler)
