@@ -191,6 +191,20 @@ def test_image_folder_errors(tmp_path, frames):
     assert [f.valid for f in out] == [True, True, True, False] and "differs" in out[3].error
 
 
+def test_a_stray_first_image_of_another_size_is_the_one_invalid_frame(tmp_path, frames):
+    """The folder's size is the most common among its first images: a first file of another size
+    (a thumbnail) is refused, not every frame after it (which the first frame's size did)."""
+    from vehicle_nlos.camera.readahead import ReadAhead
+
+    folder = write_images(tmp_path / "stray", frames[:8])
+    cv2.imwrite(str(folder / "000000.png"), cv2.resize(frames[0], None, fx=0.5, fy=0.5))
+    for src in (source_class("images")(folder), ReadAhead(source_class("images")(folder), 2)):
+        out = read_all(src)
+        assert [f.valid for f in out] == [False] + [True] * 7
+        h, w = frames[0].shape[:2]
+        assert f"differs from the folder's (most of its first 5 images) {w}x{h}" in out[0].error
+
+
 # ---------------------------------------------------------------- bags
 
 BAGS = {"sqlite3": "bag2_sqlite", "mcap": "bag2_mcap", "ros1": "bag1.bag"}

@@ -76,6 +76,7 @@ class Source(abc.ABC):
         self.log = logging.getLogger(f"vehicle_nlos.camera.{self.name}")
         self._is_open = False
         self._shape: tuple[int, ...] | None = None  # of the first valid frame: every frame must have it
+        self._shape_of = "the first frame's"  # where _shape came from, for the error of a frame that differs
         self._invalid_run = 0  # invalid frames since the last valid one
 
     @property
@@ -105,7 +106,7 @@ class Source(abc.ABC):
             elif frame.image.shape != self._shape:  # a stream's size is fixed: the graph was set up for it
                 (h, w), (h0, w0) = frame.image.shape[:2], self._shape[:2]
                 frame = Frame(None, frame.stamp, frame.seq, frame.dropped,
-                              error=f"size {w}x{h} differs from the first frame's {w0}x{h0}")
+                              error=f"size {w}x{h} differs from {self._shape_of} {w0}x{h0}")
         if frame is not None:
             self.stats.dropped += frame.dropped
             if frame.valid:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections import Counter
 from pathlib import Path
 
 import cv2
@@ -11,10 +12,16 @@ from vehicle_nlos.errors import SourceError
 
 IMAGE_SUFFIXES = frozenset({".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm", ".ppm", ".pnm",
                             ".webp"})
+SIZE_PROBE = 5  # images read at open to find the folder's frame size
 
 
 class ImageFolderSource(Source):
-    """Every image file of a folder, sorted by name (drive-format.md); unreadable files are invalid frames."""
+    """Every image file of a folder, sorted by name (drive-format.md); unreadable files are invalid frames.
+
+    The frame size is the most common one among the first `SIZE_PROBE` readable images (the earliest
+    on a tie), not simply the first image's: a stray first file of another size (a thumbnail, an
+    export at the wrong scale) is then the one invalid frame, instead of every frame after it.
+    """
 
     name = "images"
 
@@ -41,6 +48,12 @@ class ImageFolderSource(Source):
             raise SourceError(f"{self.path}: the folder holds no images "
                               f"(expected files ending in {', '.join(sorted(IMAGE_SUFFIXES))})")
         self._k = 0
+        shapes = [im.shape for im in (cv2.imread(str(f), self._flag) for f in self._files[:SIZE_PROBE])
+                  if im is not None]
+        if shapes:
+            counts = Counter(shapes)
+            self._shape = max(shapes, key=lambda shape: counts[shape])  # max keeps the earliest of a tie
+            self._shape_of = f"the folder's (most of its first {SIZE_PROBE} images)"
 
     def _read(self) -> Frame | None:
         if self._k >= len(self._files):

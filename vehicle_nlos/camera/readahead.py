@@ -50,6 +50,7 @@ class ReadAhead(Source):
 
     def _open(self) -> None:
         self.source.open()
+        self._shape, self._shape_of = self.source._shape, self.source._shape_of  # a size found at open
         self._stop.clear()
         self._ended = False
         self._queue = queue.Queue(maxsize=self.depth)
