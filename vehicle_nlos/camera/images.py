@@ -18,8 +18,8 @@ SIZE_PROBE = 5  # images read at open to find the folder's frame size
 class ImageFolderSource(Source):
     """Every image file of a folder, sorted by name (drive-format.md); unreadable files are invalid frames.
 
-    The frame size is the most common one among the first `SIZE_PROBE` readable images (the earliest
-    on a tie), not simply the first image's: a stray first file of another size (a thumbnail, an
+    The frame size is the most common one among the readable files of the first `SIZE_PROBE` (the
+    earliest on a tie), not simply the first image's: a stray first file of another size (a thumbnail, an
     export at the wrong scale) is then the one invalid frame, instead of every frame after it.
     """
 
