@@ -24,6 +24,7 @@ from vehicle_nlos import msgs
 from vehicle_nlos.camera import source_for_drive
 from vehicle_nlos.errors import GeometryError, ParameterError
 from vehicle_nlos.geometry import GroundSampler, Region, as_homography, block_for
+from vehicle_nlos.ground_raster import GroundRaster
 from vehicle_nlos.runtime import Node, Param
 from vehicle_nlos.stabilize import StabConfig, StabResult, Stabilizer as Tracker
 from vehicle_nlos.stabilize_process import TrackerProcess
@@ -117,6 +118,9 @@ class Stabilizer(Node):
         "sample_max_width": Param(0, "sample the ground in 2x2 pixel blocks (4x4, ...) while the image is wider "
                                      "than this (px; 0: pixel by pixel): a moving camera's maps cost a quarter, "
                                      "for some sensitivity (geometry.py, 'Pixel blocks')", min=0, max=100000),
+        "sample_raster_m": Param(0.0, "sample the ground through texels of this size fixed on the floor (m; 0: "
+                                      "bin image pixels by their centres): a moving camera's floor texture stays "
+                                      "in its cells (ground_raster.py)", min=0.0, max=0.1),
         "tracker_process": Param(False, "track (and map each new homography's ground pixels) in a child "
                                         "process; on the deterministic executor (replay) it works on the next "
                                         "frame while this one goes through the graph"),
@@ -160,13 +164,17 @@ class Stabilizer(Node):
     def _setup(self, shape: tuple[int, int]) -> None:
         if self.process is None:
             self.tracker = Tracker(self.H0, shape, self.config)
+        raster = self.param("sample_raster_m")
         try:
-            block = block_for(shape[1], self.param("sample_max_width"))
-            self.sampler = GroundSampler(self.region, shape, self.H0, block=block)
+            if raster > 0:
+                self.sampler = GroundRaster(self.region, shape, self.H0, texel_m=raster)
+            else:
+                block = block_for(shape[1], self.param("sample_max_width"))
+                self.sampler = GroundSampler(self.region, shape, self.H0, block=block)
         except GeometryError as exc:
             self.log.error("observation region unusable, every ground patch is invalid: %s", exc)
-        if self.process is not None:
-            self.process.setup(self.H0, shape, self.config, self.sampler)
+        if self.process is not None:  # a raster's texels are fixed: no per-homography maps to make there
+            self.process.setup(self.H0, shape, self.config, None if raster > 0 else self.sampler)
             self.tracker = self.process
 
     def on_next_image(self, msg: msgs.Image) -> None:

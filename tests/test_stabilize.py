@@ -521,6 +521,32 @@ def test_node_samples_a_wide_camera_in_pixel_blocks(moving):
     assert mean[0] == pytest.approx(mean[1], abs=0.5)
 
 
+def test_node_samples_through_a_ground_raster_alike_in_the_tracker_process_and_here(moving):
+    """``sample_raster_m`` > 0: patches through fixed ground texels (vehicle_nlos/ground_raster.py); the
+    tracker process then sends no maps, and the patches are the in-process ones to the bit."""
+    from vehicle_nlos.ground_raster import GroundRaster
+    from vehicle_nlos.nodes.stabilizer import Stabilizer as Node
+    from vehicle_nlos.runtime import DeterministicExecutor
+
+    frames, Ht = moving
+    runs = []
+    for process in (False, True):
+        ex = DeterministicExecutor()
+        node = Node("stabilizer", params={"image_to_ground": Ht[0].ravel().tolist(), "sample_raster_m": 0.005,
+                                          "tracker_process": process})
+        ex.add_node(node)
+        seen: list[msgs.GroundPatch] = []
+        ex.subscribe("/ground/patch", seen.append)
+        ex.start()
+        for k, f in enumerate(frames[:8]):
+            ex.publish("camera/image_raw", msgs.Image(stamp=k / FPS, seq=k, image=f, encoding="mono8"))
+        ex.stop()
+        assert isinstance(node.sampler, GroundRaster) and all(p.valid and p.mask.any() for p in seen)
+        runs.append(seen)
+    for a, b in zip(*runs):
+        assert np.array_equal(a.values, b.values) and np.array_equal(a.counts, b.counts) and a.n_pixels == b.n_pixels
+
+
 def test_node_needs_a_first_homography():
     from vehicle_nlos.nodes.stabilizer import Stabilizer as Node
     from vehicle_nlos.runtime import DeterministicExecutor

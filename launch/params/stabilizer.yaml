@@ -15,6 +15,14 @@ stabilizer:
     # "Pixel blocks"): the maps a vibrating or moving camera makes each frame cost a quarter (960x540 replay
     # 58 -> 74 frames/s), but the 960x540 renders' step SNR at the true bearing falls by 10-18%
     sample_max_width: 0     # 0: pixel by pixel
+    # sample through square texels of this size fixed on the floor, warped from each frame (bilinear), instead
+    # of binning image pixels by their centres (vehicle_nlos/ground_raster.py): on a moving camera the pixel grid
+    # slides over the floor texture and the cells' means jump with it (moving_empty: residual per 2-deg psi
+    # group 0.48 -> 0.20 grey at 1 cm texels; parked_empty 0.087 -> 0.081). At 0.005, bench/detection: in time
+    # 3/15 (2/15 binning pixels), median lead +0.27 s (-0.10), negatives 10/10; bench/detection_starts: 12/60
+    # in time (4/60) but 39/40 negative runs clean (40/40: moving_standing from 0.3 s went to APPROACHING at
+    # 6.50 s), so it stays off until that is understood
+    sample_raster_m: 0.0    # 0: bin pixels
     # track, and map the ground pixels of each new homography, in a child process
     # (vehicle_nlos/stabilize_process.py): launch/replay.launch.yaml sets it, so the deterministic
     # executor's lookahead tracks frame k+1 there while frame k goes through the graph (same outputs);

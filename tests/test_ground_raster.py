@@ -1,0 +1,115 @@
+"""GroundRaster: the region sampled through texels fixed on the floor (vehicle_nlos/ground_raster.py)."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from vehicle_nlos import drive as drive_format
+from vehicle_nlos import geometry as g
+from vehicle_nlos.errors import GeometryError
+from vehicle_nlos.ground_raster import GroundRaster
+
+ROOT = Path(__file__).resolve().parents[1]
+H0 = drive_format.load(ROOT / "sim_data" / "parked_approach" / "drive.yaml").image_to_ground
+SHAPE = (360, 640)
+REGION = g.Region()
+
+
+def _floor_image(H: np.ndarray, floor, shape=SHAPE) -> np.ndarray:
+    """The image of a floor whose brightness is ``floor(X, Y)``, sampled at each pixel's ground point."""
+    v, u = np.mgrid[0:shape[0], 0:shape[1]].astype(np.float64)
+    p = H @ np.stack([u.ravel(), v.ravel(), np.ones(u.size)])
+    X, Y = (p[:2] / p[2]).reshape(2, *shape)
+    return floor(X, Y).astype(np.float32)
+
+
+def test_a_uniform_floor_gives_its_grey_and_about_the_pixels_of_the_pixel_sampler():
+    raster, pixels = GroundRaster(REGION, SHAPE, H0), g.GroundSampler(REGION, SHAPE, H0)
+    assert raster.grid == pixels.grid  # the same cells: everything downstream is unchanged
+    values, mask, n = raster.sample(np.full(SHAPE, 117, np.uint8), H0)
+    assert mask.any() and np.allclose(values[mask], 117.0, atol=1e-3) and not values[~mask].any()
+    counts = raster.counts(H0)
+    assert ((counts > 0) == mask).all() and counts.sum() >= n
+    assert n == pytest.approx(pixels.counts(H0).sum(), rel=0.05)  # n_pixels: image pixels, not texels
+
+
+def test_cells_take_the_floor_under_them():
+    """A floor brightness that varies with psi and rho comes out at each cell's centre."""
+    def floor(X, Y):
+        return 100.0 + 30.0 * np.cos(3.0 * np.arctan2(X, -Y)) + 10.0 * np.hypot(X, Y)
+
+    raster = GroundRaster(REGION, SHAPE, H0)
+    values, mask, _ = raster.sample(_floor_image(H0, floor), H0)
+    grid = raster.grid
+    psi, rho = np.meshgrid(g.psi_bin_centres(grid.n_psi),
+                           np.linspace(REGION.rho_min, REGION.rho_max, 2 * grid.n_rho + 1)[1::2])
+    expected = floor(rho * np.sin(psi), -rho * np.cos(psi))
+    err = np.abs(values - expected)[mask]
+    assert np.median(err) < 0.1 and np.percentile(err, 99) < 1.0
+
+
+def test_a_right_hand_corner_samples_the_mirror_image_alike():
+    """The reflection in a right-hand corner's homography (drive-format.md) is handled like the rest."""
+    flip = np.array([[-1.0, 0.0, SHAPE[1] - 1.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+    rng = np.random.default_rng(3)
+    image = rng.integers(40, 200, SHAPE, dtype=np.uint8)
+    left, right = GroundRaster(REGION, SHAPE, H0), GroundRaster(REGION, SHAPE, H0 @ flip)
+    a, ma, na = left.sample(image, H0)
+    b, mb, nb = right.sample(np.ascontiguousarray(image[:, ::-1]), H0 @ flip)
+    assert np.array_equal(ma, mb) and na == nb
+    np.testing.assert_allclose(a, b, atol=0.01)  # remap interpolates at 1/32 px: mirrored fractions round apart
+
+
+def test_a_camera_sliding_over_a_textured_floor_keeps_its_cells_steady():
+    """The point of the raster. A textured floor (8-25 cm wavelengths: band-limited at these pixels, as a
+    lens and the simulator's footprint-filtered texture make it), seen by a camera whose view slides by
+    a fraction of a pixel each frame: binned by pixel centres, a cell's mean jumps as pixels cross its
+    edges; through texels it follows the floor. Over the cells both see in every frame, the temporal
+    spread of a cell's value is several times lower, with the same homographies."""
+    rng = np.random.default_rng(7)
+    k = rng.uniform(2 * math.pi / 0.25, 2 * math.pi / 0.08, (24, 2)) * rng.choice([-1, 1], (24, 2))
+    phase = rng.uniform(0, 2 * math.pi, 24)
+
+    def floor(X, Y):
+        return 120.0 + sum(2.0 * np.cos(kx * X + ky * Y + p) for (kx, ky), p in zip(k, phase))
+
+    series = {}
+    for name, make in (("pixels", g.GroundSampler), ("texels", GroundRaster)):
+        sampler = make(REGION, SHAPE, H0)
+        frames = []
+        for step in range(12):
+            S = np.array([[1.0, 0.0, 0.37 * step], [0.0, 1.0, 0.23 * step], [0.0, 0.0, 1.0]])
+            H = H0 @ S  # the same floor, the pixel grid moved by (0.37, 0.23) px a frame
+            image = np.clip(np.rint(_floor_image(H, floor)), 0, 255).astype(np.uint8)
+            values, mask, _ = sampler.sample(image, H)
+            frames.append(np.where(mask, values, np.nan))
+        series[name] = np.array(frames)
+    both = np.all(np.isfinite(series["pixels"]) & np.isfinite(series["texels"]), axis=0)
+    assert both.sum() > 1000
+    spread = {name: float(np.median(v[:, both].std(axis=0))) for name, v in series.items()}
+    assert spread["texels"] < spread["pixels"] / 3, spread  # measured 0.15 against 1.40 grey
+
+
+def test_a_repeated_homography_reuses_where_the_texels_fall():
+    raster = GroundRaster(REGION, SHAPE, H0)
+    raster.sample(np.zeros(SHAPE, np.uint8), H0)
+    placed = raster._texels
+    raster.sample(np.ones(SHAPE, np.uint8), H0.copy())
+    assert raster._texels is placed
+
+
+def test_a_region_out_of_view_is_all_masked_and_bad_settings_are_refused():
+    raster = GroundRaster(REGION, SHAPE, H0)
+    away = H0 @ np.array([[1.0, 0.0, 5000.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])  # region far off the frame
+    values, mask, n = raster.sample(np.full(SHAPE, 50, np.uint8), away)
+    assert n == 0 and not mask.any() and not values.any()
+    with pytest.raises(GeometryError, match="texel size"):
+        GroundRaster(REGION, SHAPE, H0, texel_m=0.5)
+    with pytest.raises(GeometryError, match="pixel blocks"):
+        GroundRaster(REGION, SHAPE, H0, block=2)
+    with pytest.raises(GeometryError, match="no pixel-to-cell maps"):
+        raster.compute_maps(H0)

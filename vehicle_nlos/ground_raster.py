@@ -1,0 +1,167 @@
+"""The observation region sampled through a raster of ground texels fixed in the corner frame.
+
+`GroundRaster` is a `geometry.GroundSampler` (same polar grid, same ``sample`` /
+``counts`` / ``patch``) that does not scatter image pixels by their centres. Each
+frame is warped onto square texels of ``texel_m`` metres that cover the region
+(bilinear, ``cv2.remap``), and a map made once bins the texels into the grid's
+cells: a cell's value is the mean of its texels.
+
+Why: on a moving camera the pixel grid slides over the floor texture, and which
+pixels' centres fall in a cell changes from frame to frame. A cell's mean then
+jumps with the texture (a floor texel of 12% contrast against a penumbra of
+0.1%), and the background, an average per cell, keeps none of it steady. A
+texel stays on the same piece of floor, so the frame's interpolated texture at
+a texel is nearly the same from frame to frame and the background cancels it.
+Measured on the committed drives, the temporal std of the background residual
+(an EMA per cell, as `background`) per 2-deg psi group, median over groups:
+
+- moving_empty (640x360): 0.48 grey binning pixels, 0.20 through 1 cm texels,
+  with the true homographies and with the stabiliser's alike (so it is the
+  sampling, not the tracking); 5 mm texels gave the same;
+- parked_empty: 0.087 and 0.081.
+
+(tests/test_ground_raster.py shows the mechanism on a synthetic floor: a cell's
+spread 1.40 grey binning pixels, 0.15 through texels.) End to end, with 5 mm
+texels (the stabiliser's ``sample_raster_m``, off by default: see
+launch/params/stabilizer.yaml for why), bench/detection flagged 3/15 in time
+against 2/15, at a median lead of +0.27 s against -0.10 s; the moving drives
+stayed below the noise.
+
+Counts. Texels are not independent samples (one pixel feeds several).
+``n_pixels`` is the image pixels the texels in view cover: the sum over them of
+``texel_m^2`` over the pixel's ground footprint there (``|det H| / w^3``). A
+cell's count, the weight the inference gives it, is that sum over the cell's
+texels, rounded, but at least 1 for a cell with a texel in view: a texel is a
+sample of the floor however small its cell. (So ``counts.sum()`` exceeds
+``n_pixels``: 74k against 34k on parked_approach, where most of the 0.25-deg
+cells by the corner are a fraction of a pixel.) Rounding those down instead
+(as a running total, so the counts added up to the pixels) masked them and
+lost the in-time detections on the committed drives, 3/15 -> 0/15. Texels outside the frame or
+behind the camera (the module doc of `geometry`: the sign of ``w``) are left
+out, so a cell's value is the mean of the texels that were seen.
+
+Cost: for a new ``H`` the texels' pixel positions (one 3x3 product over the
+texels), their validity and the counts; per frame one remap of the texels and
+one weighted ``bincount``. A repeated ``H`` (a parked camera) reuses the first
+part. The texels are fixed, so no per-frame pixel-to-cell maps are made: the
+stabiliser's tracker process has none to send (`nodes/stabilizer.py`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from vehicle_nlos.errors import GeometryError
+from vehicle_nlos.geometry import GroundSampler, PixelMaps, as_homography, front_sign
+
+_ROW = 256  # texels per row of the remap maps (cv2.remap takes at most 32767 columns)
+
+
+@dataclass(slots=True)
+class _Texels:
+    """Where the texels fall in the image for one homography."""
+
+    H: np.ndarray
+    map_u: np.ndarray  # (rows, _ROW) float32 image columns of the texels in view, crop coordinates
+    map_v: np.ndarray
+    crop: tuple[int, int, int, int]  # v0, v1, u0, u1 of the image rows and columns those texels read
+    n: int  # texels in view
+    cell: np.ndarray  # (n,) intp cell of each texel in view
+    inv_texels: np.ndarray  # flat float64 1 / texels per cell (0 where none)
+    counts: np.ndarray  # (n_rho, n_psi) int32 weights: image pixels per cell, at least 1 where a texel is seen
+    n_pixels: int  # image pixels the texels in view cover
+
+
+@dataclass
+class GroundRaster(GroundSampler):
+    """`GroundSampler` through ground texels of ``texel_m`` metres (module doc)."""
+
+    texel_m: float = 0.005
+    _points: np.ndarray = field(init=False, repr=False)  # (3, T) homogeneous ground points of the region's texels
+    _cells: np.ndarray = field(init=False, repr=False)  # (T,) intp cell of each texel
+    _texels: _Texels | None = field(init=False, default=None, repr=False)
+
+    def __post_init__(self) -> None:
+        if not 0.0005 <= self.texel_m <= 0.1:
+            raise GeometryError(f"texel size {self.texel_m!r} m: expected 0.0005-0.1 m")
+        if self.block != 1:
+            raise GeometryError("a ground raster samples texels, not pixel blocks (block must be 1)")
+        super().__post_init__()
+        r = self.region
+        n = int(np.ceil(r.rho_max / self.texel_m))
+        centres = (np.arange(n) + 0.5) * self.texel_m
+        X, Y = np.meshgrid(centres, -centres)  # the region's quadrant: X >= 0, Y <= 0
+        rho = np.hypot(X, Y)
+        inside = (rho >= r.rho_min) & (rho <= r.rho_max)
+        psi = np.arctan2(X[inside], -Y[inside])
+        self._cells = self.grid.cell_index(psi, rho[inside], inside=True)
+        self._points = np.stack([X[inside], Y[inside], np.ones(int(inside.sum()))])
+
+    def compute_maps(self, H: np.ndarray) -> PixelMaps:
+        raise GeometryError("a ground raster has no pixel-to-cell maps (its texels are fixed)")
+
+    def adopt(self, maps: PixelMaps) -> None:
+        raise GeometryError("a ground raster has no pixel-to-cell maps to adopt")
+
+    def counts(self, H: np.ndarray) -> np.ndarray:
+        """Image pixels per cell, ``(n_rho, n_psi)`` int32, for homography ``H`` (module doc: Counts)."""
+        return self._texels_for(H).counts
+
+    def sample(self, image: np.ndarray, H: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
+        """``(values, mask, n_pixels)``: cell means (float32, 0 where masked) of ``image`` under ``H``."""
+        if image.shape[:2] != self.image_shape:
+            raise GeometryError(f"image is {image.shape[1]}x{image.shape[0]}, the sampler was made for "
+                                f"{self.image_shape[1]}x{self.image_shape[0]}")
+        t = self._texels_for(H)
+        if t.n == 0:  # the region is out of view
+            return np.zeros(self.grid.shape, np.float32), np.zeros(self.grid.shape, bool), 0
+        v0, v1, u0, u1 = t.crop
+        crop = image[v0:v1, u0:u1]
+        if crop.ndim == 3:  # bgr8: the channels' equal-weight mean (geometry's module doc, Colour)
+            crop = crop.mean(axis=2, dtype=np.float32)
+        texels = cv2.remap(crop.astype(np.float32, copy=False), t.map_u, t.map_v, cv2.INTER_LINEAR,
+                           borderMode=cv2.BORDER_REPLICATE).ravel()[:t.n]
+        sums = np.bincount(t.cell, weights=texels, minlength=t.inv_texels.size)
+        mask = t.counts > 0
+        values = np.where(mask, (sums * t.inv_texels).reshape(self.grid.shape), 0.0).astype(np.float32)
+        return values, mask, t.n_pixels
+
+    def _texels_for(self, H: np.ndarray) -> _Texels:
+        H = as_homography(H)
+        t = self._texels
+        if t is not None and np.array_equal(t.H, H):
+            return t
+        self._texels = t = self._place(H)
+        return t
+
+    def _place(self, H: np.ndarray) -> _Texels:
+        """Pixel positions, validity and counts of the texels under ``H``."""
+        h, w = self.image_shape
+        p = np.linalg.inv(H) @ self._points
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u, v = p[0] / p[2], p[1] / p[2]
+        seen = (np.sign(p[2]) == front_sign(H, self.image_shape)) & (u >= 0) & (u <= w - 1) & (v >= 0) & (v <= h - 1)
+        idx = np.flatnonzero(seen)
+        u, v, cell = u[idx], v[idx], self._cells[idx]
+        n_cells = self.grid.n_psi * self.grid.n_rho
+        if idx.size:
+            u0, v0 = int(np.floor(u.min())), int(np.floor(v.min()))
+            u1, v1 = min(w, int(np.ceil(u.max())) + 2), min(h, int(np.ceil(v.max())) + 2)
+        else:
+            u0 = v0 = u1 = v1 = 0
+        # pixels a texel covers: its area over the ground footprint of a pixel there, |det H| / w^3
+        w_img = H[2, 0] * u + H[2, 1] * v + H[2, 2]
+        covered = self.texel_m ** 2 * np.abs(w_img) ** 3 / abs(np.linalg.det(H))
+        texels = np.bincount(cell, minlength=n_cells)
+        pixels = np.bincount(cell, weights=covered, minlength=n_cells)
+        counts = np.where(texels > 0, np.maximum(np.rint(pixels), 1), 0).astype(np.int32).reshape(self.grid.shape)
+        pad = (-idx.size) % _ROW
+        maps = [np.concatenate([a - o, np.zeros(pad)]).astype(np.float32).reshape(-1, _ROW)
+                for a, o in ((u, u0), (v, v0))]
+        with np.errstate(divide="ignore"):
+            inv = np.where(texels > 0, 1.0 / texels, 0.0)
+        return _Texels(H=H.copy(), map_u=maps[0], map_v=maps[1], crop=(v0, v1, u0, u1), n=int(idx.size),
+                       cell=cell, inv_texels=inv, counts=counts, n_pixels=int(round(float(pixels.sum()))))
