@@ -40,10 +40,12 @@ lost the in-time detections on the committed drives, 3/15 -> 0/15. Texels outsid
 behind the camera (the module doc of `geometry`: the sign of ``w``) are left
 out, so a cell's value is the mean of the texels that were seen.
 
-Cost: for a new ``H`` the texels' pixel positions (one 3x3 product over the
-texels), their validity and the counts; per frame one remap of the texels and
-one weighted ``bincount``. A repeated ``H`` (a parked camera) reuses the first
-part. The texels are fixed, so no per-frame pixel-to-cell maps are made: the
+Cost: for a new ``H`` the texels' pixel positions, their validity and the
+counts; per frame one remap of the texels and one weighted ``bincount``. A
+repeated ``H`` (a parked camera) reuses the first part. Measured at 640x360 on
+one core, a new ``H`` every frame: 9.6 ms a frame with 5 mm texels (280k of
+them), 2.2 ms with 1 cm; binning pixels, ~1 ms. That, too, is why it is opt-in:
+a 640x360 replay of moving_approach ran at about half the frame rate. The texels are fixed, so no per-frame pixel-to-cell maps are made: the
 stabiliser's tracker process has none to send (`nodes/stabilizer.py`).
 """
 
@@ -80,7 +82,8 @@ class GroundRaster(GroundSampler):
     """`GroundSampler` through ground texels of ``texel_m`` metres (module doc)."""
 
     texel_m: float = 0.005
-    _points: np.ndarray = field(init=False, repr=False)  # (3, T) homogeneous ground points of the region's texels
+    _X: np.ndarray = field(init=False, repr=False)  # (T,) ground X of the region's texel centres
+    _Y: np.ndarray = field(init=False, repr=False)  # (T,) ground Y
     _cells: np.ndarray = field(init=False, repr=False)  # (T,) intp cell of each texel
     _texels: _Texels | None = field(init=False, default=None, repr=False)
 
@@ -98,7 +101,7 @@ class GroundRaster(GroundSampler):
         inside = (rho >= r.rho_min) & (rho <= r.rho_max)
         psi = np.arctan2(X[inside], -Y[inside])
         self._cells = self.grid.cell_index(psi, rho[inside], inside=True)
-        self._points = np.stack([X[inside], Y[inside], np.ones(int(inside.sum()))])
+        self._X, self._Y = np.ascontiguousarray(X[inside]), np.ascontiguousarray(Y[inside])
 
     def compute_maps(self, H: np.ndarray) -> PixelMaps:
         raise GeometryError("a ground raster has no pixel-to-cell maps (its texels are fixed)")
@@ -140,10 +143,13 @@ class GroundRaster(GroundSampler):
     def _place(self, H: np.ndarray) -> _Texels:
         """Pixel positions, validity and counts of the texels under ``H``."""
         h, w = self.image_shape
-        p = np.linalg.inv(H) @ self._points
+        G = np.linalg.inv(H)
+        X, Y = self._X, self._Y
+        wt = G[2, 0] * X + G[2, 1] * Y + G[2, 2]  # row by row: a (3, 3) @ (3, T) product was 8x slower
         with np.errstate(divide="ignore", invalid="ignore"):
-            u, v = p[0] / p[2], p[1] / p[2]
-        seen = (np.sign(p[2]) == front_sign(H, self.image_shape)) & (u >= 0) & (u <= w - 1) & (v >= 0) & (v <= h - 1)
+            u = (G[0, 0] * X + G[0, 1] * Y + G[0, 2]) / wt
+            v = (G[1, 0] * X + G[1, 1] * Y + G[1, 2]) / wt
+        seen = (np.sign(wt) == front_sign(H, self.image_shape)) & (u >= 0) & (u <= w - 1) & (v >= 0) & (v <= h - 1)
         idx = np.flatnonzero(seen)
         u, v, cell = u[idx], v[idx], self._cells[idx]
         n_cells = self.grid.n_psi * self.grid.n_rho
@@ -154,7 +160,8 @@ class GroundRaster(GroundSampler):
             u0 = v0 = u1 = v1 = 0
         # pixels a texel covers: its area over the ground footprint of a pixel there, |det H| / w^3
         w_img = H[2, 0] * u + H[2, 1] * v + H[2, 2]
-        covered = self.texel_m ** 2 * np.abs(w_img) ** 3 / abs(np.linalg.det(H))
+        a = np.abs(w_img)
+        covered = (self.texel_m ** 2 / abs(np.linalg.det(H))) * (a * a * a)
         texels = np.bincount(cell, minlength=n_cells)
         pixels = np.bincount(cell, weights=covered, minlength=n_cells)
         counts = np.where(texels > 0, np.maximum(np.rint(pixels), 1), 0).astype(np.int32).reshape(self.grid.shape)
