@@ -36,17 +36,18 @@ sample of the floor however small its cell. (So ``counts.sum()`` exceeds
 ``n_pixels``: 74k against 34k on parked_approach, where most of the 0.25-deg
 cells by the corner are a fraction of a pixel.) Rounding those down instead
 (as a running total, so the counts added up to the pixels) masked them and
-lost the in-time detections on the committed drives, 3/15 -> 0/15. Texels outside the frame or
-behind the camera (the module doc of `geometry`: the sign of ``w``) are left
-out, so a cell's value is the mean of the texels that were seen.
+lost the in-time detections on the committed drives, 3/15 -> 0/15. Texels
+outside the frame or behind the camera (the module doc of `geometry`: the sign
+of ``w``) are left out, so a cell's value is the mean of the texels seen.
 
 Cost: for a new ``H`` the texels' pixel positions, their validity and the
 counts; per frame one remap of the texels and one weighted ``bincount``. A
 repeated ``H`` (a parked camera) reuses the first part. Measured at 640x360 on
 one core, a new ``H`` every frame: 9.6 ms a frame with 5 mm texels (280k of
 them), 2.2 ms with 1 cm; binning pixels, ~1 ms. That, too, is why it is opt-in:
-a 640x360 replay of moving_approach ran at about half the frame rate. The texels are fixed, so no per-frame pixel-to-cell maps are made: the
-stabiliser's tracker process has none to send (`nodes/stabilizer.py`).
+a 640x360 replay of moving_approach ran at about half the frame rate. The
+texels are fixed, so no per-frame pixel-to-cell maps are made: the stabiliser's
+tracker process has none to send (`nodes/stabilizer.py`).
 """
 
 from __future__ import annotations
