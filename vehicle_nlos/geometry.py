@@ -589,9 +589,7 @@ class GroundSampler:
 
     def sample(self, image: np.ndarray, H: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
         """``(values, mask, n_pixels)``: cell means (float32, 0 where masked) of ``image`` under ``H``."""
-        if image.shape[:2] != self.image_shape:
-            raise GeometryError(f"image is {image.shape[1]}x{image.shape[0]}, the sampler was made for "
-                                f"{self.image_shape[1]}x{self.image_shape[0]}")
+        self._check_size(image)
         m = self._maps_for(H)
         v0, v1, u0, u1 = m.box
         k = self.block
@@ -614,6 +612,11 @@ class GroundSampler:
             sums = np.bincount(m.cell, weights=pixels, minlength=m.counts.size)
         values = np.multiply(sums, scale, out=sums if sums.dtype == np.float64 else None)
         return values.astype(np.float32, copy=False).reshape(self.grid.shape), m.counts > 0, m.n_pixels
+
+    def _check_size(self, image: np.ndarray) -> None:
+        if image.shape[:2] != self.image_shape:
+            raise GeometryError(f"image is {image.shape[1]}x{image.shape[0]}, the sampler was made for "
+                                f"{self.image_shape[1]}x{self.image_shape[0]}")
 
     def patch(self, image: np.ndarray, H: np.ndarray, *, stamp: float, seq: int,
               quality: msgs.StabQuality | None = None, valid: bool = True) -> msgs.GroundPatch:

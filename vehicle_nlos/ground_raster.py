@@ -116,9 +116,7 @@ class GroundRaster(GroundSampler):
 
     def sample(self, image: np.ndarray, H: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
         """``(values, mask, n_pixels)``: cell means (float32, 0 where masked) of ``image`` under ``H``."""
-        if image.shape[:2] != self.image_shape:
-            raise GeometryError(f"image is {image.shape[1]}x{image.shape[0]}, the sampler was made for "
-                                f"{self.image_shape[1]}x{self.image_shape[0]}")
+        self._check_size(image)
         t = self._texels_for(H)
         if t.n == 0:  # the region is out of view
             return np.zeros(self.grid.shape, np.float32), np.zeros(self.grid.shape, bool), 0
@@ -152,23 +150,23 @@ class GroundRaster(GroundSampler):
             v = (G[1, 0] * X + G[1, 1] * Y + G[1, 2]) / wt
         seen = (np.sign(wt) == front_sign(H, self.image_shape)) & (u >= 0) & (u <= w - 1) & (v >= 0) & (v <= h - 1)
         idx = np.flatnonzero(seen)
-        u, v, cell = u[idx], v[idx], self._cells[idx]
+        u, v, wt, cell = u[idx], v[idx], wt[idx], self._cells[idx]
         n_cells = self.grid.n_psi * self.grid.n_rho
         if idx.size:
             u0, v0 = int(np.floor(u.min())), int(np.floor(v.min()))
             u1, v1 = min(w, int(np.ceil(u.max())) + 2), min(h, int(np.ceil(v.max())) + 2)
         else:
             u0 = v0 = u1 = v1 = 0
-        # pixels a texel covers: its area over the ground footprint of a pixel there, |det H| / w^3
-        w_img = H[2, 0] * u + H[2, 1] * v + H[2, 2]
-        a = np.abs(w_img)
-        covered = (self.texel_m ** 2 / abs(np.linalg.det(H))) * (a * a * a)
+        # pixels a texel covers: its area over the ground footprint of a pixel there, |det H| / w^3, where
+        # w = H[2] . (u, v, 1) is 1 / wt for the pixel G maps the texel to
+        r = np.abs(wt)
+        covered = (self.texel_m ** 2 / abs(np.linalg.det(H))) / (r * r * r)
         texels = np.bincount(cell, minlength=n_cells)
         pixels = np.bincount(cell, weights=covered, minlength=n_cells)
         counts = np.where(texels > 0, np.maximum(np.rint(pixels), 1), 0).astype(np.int32).reshape(self.grid.shape)
         pad = (-idx.size) % _ROW
-        maps = [np.concatenate([a - o, np.zeros(pad)]).astype(np.float32).reshape(-1, _ROW)
-                for a, o in ((u, u0), (v, v0))]
+        maps = [np.concatenate([c - o, np.zeros(pad)]).astype(np.float32).reshape(-1, _ROW)
+                for c, o in ((u, u0), (v, v0))]
         with np.errstate(divide="ignore"):
             inv = np.where(texels > 0, 1.0 / texels, 0.0)
         return _Texels(H=H.copy(), map_u=maps[0], map_v=maps[1], crop=(v0, v1, u0, u1), n=int(idx.size),

@@ -6,6 +6,7 @@ from collections import Counter
 from pathlib import Path
 
 import cv2
+import numpy as np
 
 from vehicle_nlos.camera.base import Frame, Source
 from vehicle_nlos.errors import SourceError
@@ -32,6 +33,7 @@ class ImageFolderSource(Source):
         self.path = Path(path)
         self.fps = float(fps)
         self._files: list[Path] = []
+        self._probed: dict[int, np.ndarray | None] = {}  # the images read at open for the size, until read
         self._k = 0
         # JPEG decodes straight to luma with IMREAD_GRAYSCALE: no colour conversion for mono8
         self._flag = cv2.IMREAD_GRAYSCALE if encoding == "mono8" else cv2.IMREAD_COLOR
@@ -48,8 +50,8 @@ class ImageFolderSource(Source):
             raise SourceError(f"{self.path}: the folder holds no images "
                               f"(expected files ending in {', '.join(sorted(IMAGE_SUFFIXES))})")
         self._k = 0
-        shapes = [im.shape for im in (cv2.imread(str(f), self._flag) for f in self._files[:SIZE_PROBE])
-                  if im is not None]
+        self._probed = {k: cv2.imread(str(f), self._flag) for k, f in enumerate(self._files[:SIZE_PROBE])}
+        shapes = [im.shape for im in self._probed.values() if im is not None]
         if shapes:
             counts = Counter(shapes)
             self._shape = max(shapes, key=lambda shape: counts[shape])  # max keeps the earliest of a tie
@@ -60,10 +62,11 @@ class ImageFolderSource(Source):
             return None
         k, file = self._k, self._files[self._k]
         self._k += 1
-        image = cv2.imread(str(file), self._flag)
+        image = self._probed.pop(k) if k in self._probed else cv2.imread(str(file), self._flag)  # read at open
         if image is None:
             return Frame(None, k / self.fps, k, error=f"{file.name}: not a readable image")
         return Frame(image, k / self.fps, k)
 
     def _close(self) -> None:
         self._files = []
+        self._probed = {}
