@@ -173,8 +173,8 @@ class Stabilizer(Node):
                 self.sampler = GroundSampler(self.region, shape, self.H0, block=block)
         except GeometryError as exc:
             self.log.error("observation region unusable, every ground patch is invalid: %s", exc)
-        if self.process is not None:  # a raster's texels are fixed: no per-homography maps to make there
-            self.process.setup(self.H0, shape, self.config, None if raster > 0 else self.sampler)
+        if self.process is not None:
+            self.process.setup(self.H0, shape, self.config, self.sampler)
             self.tracker = self.process
 
     def on_next_image(self, msg: msgs.Image) -> None:

@@ -109,7 +109,11 @@ def test_a_region_out_of_view_is_all_masked_and_bad_settings_are_refused():
     assert n == 0 and not mask.any() and not values.any()
     with pytest.raises(GeometryError, match="texel size"):
         GroundRaster(REGION, SHAPE, H0, texel_m=0.5)
+    with pytest.raises(GeometryError, match="texel size"):
+        GroundRaster(REGION, SHAPE, H0, texel_m=0.001)  # millions of texels: finer than any pixel footprint there
     with pytest.raises(GeometryError, match="pixel blocks"):
         GroundRaster(REGION, SHAPE, H0, block=2)
-    with pytest.raises(GeometryError, match="no pixel-to-cell maps"):
-        raster.compute_maps(H0)
+    with pytest.raises(GeometryError, match="do not fit"):
+        raster.adopt(g.GroundSampler(REGION, SHAPE, H0).compute_maps(H0))
+    with pytest.raises(GeometryError, match="do not fit"):
+        raster.adopt(GroundRaster(REGION, SHAPE, H0, psi_bins=90).compute_maps(H0))

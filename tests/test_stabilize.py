@@ -523,7 +523,7 @@ def test_node_samples_a_wide_camera_in_pixel_blocks(moving):
 
 def test_node_samples_through_a_ground_raster_alike_in_the_tracker_process_and_here(moving):
     """``sample_raster_m`` > 0: patches through fixed ground texels (vehicle_nlos/ground_raster.py); the
-    tracker process then sends no maps, and the patches are the in-process ones to the bit."""
+    tracker process places them and sends their maps, and the patches are the in-process ones to the bit."""
     from vehicle_nlos.ground_raster import GroundRaster
     from vehicle_nlos.nodes.stabilizer import Stabilizer as Node
     from vehicle_nlos.runtime import DeterministicExecutor

@@ -18,6 +18,7 @@ from vehicle_nlos import drive as drive_format
 from vehicle_nlos import msgs
 from vehicle_nlos.errors import GeometryError
 from vehicle_nlos.geometry import GroundSampler, Region
+from vehicle_nlos.ground_raster import GroundRaster, TexelMaps
 from vehicle_nlos.nodes.stabilizer import Stabilizer as StabilizerNode
 from vehicle_nlos.runtime import DeterministicExecutor, Param, SourceNode, ThreadedExecutor
 from vehicle_nlos.stabilize import StabConfig, Stabilizer
@@ -112,6 +113,31 @@ def test_the_maps_of_a_sampler_in_pixel_blocks_come_back_in_blocks(drive):
         assert all(np.array_equal(x, y) for x, y in zip(fed.sample(f, r.H), sampler.sample(f, r.H)))
     with pytest.raises(GeometryError, match="blocks"):
         GroundSampler(Region(), frames[0].shape, H0).adopt(maps)
+
+
+def test_a_ground_raster_is_made_alike_in_the_child_and_its_texel_maps_come_back(drive):
+    """The child makes the caller's sampler's class with its arguments: a `GroundRaster`'s texels are
+    placed there, come back with each result, and sample as the caller's own would."""
+    H0, frames = drive
+    raster = GroundRaster(Region(0.4, 2.5), frames[0].shape, H0, texel_m=0.01, psi_bins=200)
+    tp = _process(H0, frames[0].shape, StabConfig(), raster)
+    try:
+        results = []
+        for f in frames[:6]:
+            tp.submit(f)
+            results.append(tp.result())
+    finally:
+        tp.close()
+    fed = GroundRaster(Region(0.4, 2.5), frames[0].shape, H0, texel_m=0.01, psi_bins=200)
+    for (r, maps), f in zip(results[1:], frames[1:6]):
+        assert r.valid and isinstance(maps, TexelMaps)
+        mine = raster.compute_maps(r.H)
+        assert (maps.crop, maps.n, maps.n_pixels) == (mine.crop, mine.n, mine.n_pixels) and maps.n > 1000
+        for name in ("map_u", "map_v", "cell", "inv_texels", "counts"):
+            x, y = getattr(maps, name), getattr(mine, name)
+            assert x.dtype == y.dtype and x.shape == y.shape and np.array_equal(x, y), name
+        fed.adopt(maps)
+        assert all(np.array_equal(x, y) for x, y in zip(fed.sample(f, r.H), raster.sample(f, r.H)))
 
 
 def test_a_still_camera_gets_its_maps_once(drive):

@@ -373,6 +373,17 @@ class PixelMaps:
         """Image pixels in the region (``counts.sum()``)."""
         return int(self.cell.size) * self.block ** 2
 
+    def to_parts(self) -> tuple[dict[str, np.ndarray], dict[str, object]]:
+        """``(arrays, meta)`` that `from_parts` makes these maps again from (the tracker process's ring)."""
+        return ({"inside": self.inside, "cell": self.cell, "counts": self.counts, "inv_counts": self.inv_counts},
+                {"H": self.H, "box": self.box, "block": self.block})
+
+    @classmethod
+    def from_parts(cls, arrays: dict[str, np.ndarray], meta: dict[str, object]) -> PixelMaps:
+        """The maps `to_parts` gave ``arrays`` and ``meta`` of (``arrays`` are the maps' own: not copied)."""
+        return cls(inside=arrays["inside"], cell=arrays["cell"].astype(np.intp, copy=False), counts=arrays["counts"],
+                   inv_counts=arrays["inv_counts"], **meta)
+
 
 @dataclass
 class GroundSampler:
@@ -564,6 +575,12 @@ class GroundSampler:
             return m
         self._maps = m = self.compute_maps(H)
         return m
+
+    def maps_parts(self) -> tuple[tuple[str, int, type], ...]:
+        """``(name, most elements, dtype)`` of each array of `compute_maps`'s maps' `PixelMaps.to_parts`."""
+        crop, cells = self.block_shape[0] * self.block_shape[1], self.grid.n_psi * self.grid.n_rho
+        return (("inside", crop, np.bool_), ("cell", crop, np.int32), ("counts", cells, np.int32),
+                ("inv_counts", cells, np.float32))
 
     def adopt(self, maps: PixelMaps) -> None:
         """Use ``maps`` (from `compute_maps` of a sampler made alike) for the next sample of ``maps.H``.

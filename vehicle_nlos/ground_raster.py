@@ -21,11 +21,17 @@ Measured on the committed drives, the temporal std of the background residual
 - parked_empty: 0.087 and 0.081.
 
 (tests/test_ground_raster.py shows the mechanism on a synthetic floor: a cell's
-spread 1.40 grey binning pixels, 0.15 through texels.) End to end, with 5 mm
-texels (the stabiliser's ``sample_raster_m``, off by default: see
+spread 1.40 grey binning pixels, 0.15 through texels.) End to end (the
+stabiliser's ``sample_raster_m``, off by default: see
 launch/params/stabilizer.yaml for why), bench/detection flagged 3/15 in time
-against 2/15, at a median lead of +0.27 s against -0.10 s; the moving drives
-stayed below the noise.
+against 2/15, at a median lead of +0.27 s (5 mm texels) and +0.12 s (1 cm)
+against -0.10 s; the moving drives stayed below the noise.
+
+Not done: a Gaussian low-pass of the texels on the floor (so that a floor
+point's value would not change as the camera's footprint there shrinks, which
+the simulator's mip-mapped floor does): at 4 cm sigma it cut moving_empty's
+residual a quarter, but lost an in-time detection and gave a false alarm on
+a negative drive (1 cm texels, bench/detection).
 
 Counts. Texels are not independent samples (one pixel feeds several).
 ``n_pixels`` is the image pixels the texels in view cover: the sum over them of
@@ -40,14 +46,11 @@ lost the in-time detections on the committed drives, 3/15 -> 0/15. Texels
 outside the frame or behind the camera (the module doc of `geometry`: the sign
 of ``w``) are left out, so a cell's value is the mean of the texels seen.
 
-Cost: for a new ``H`` the texels' pixel positions, their validity and the
-counts; per frame one remap of the texels and one weighted ``bincount``. A
-repeated ``H`` (a parked camera) reuses the first part. Measured at 640x360 on
-one core, a new ``H`` every frame: 9.6 ms a frame with 5 mm texels (280k of
-them), 2.2 ms with 1 cm; binning pixels, ~1 ms. That, too, is why it is opt-in:
-a 640x360 replay of moving_approach ran at about half the frame rate. The
-texels are fixed, so no per-frame pixel-to-cell maps are made: the stabiliser's
-tracker process has none to send (`nodes/stabilizer.py`).
+Cost: for a new ``H`` (`compute_maps`, which the stabiliser's tracker process
+runs, as it runs `GroundSampler.compute_maps`) the texels' pixel positions,
+their validity and the counts; per frame (`sample`) one remap of the texels and
+one weighted ``bincount``. A repeated ``H`` (a parked camera) reuses the first
+part.
 """
 
 from __future__ import annotations
@@ -58,14 +61,15 @@ import cv2
 import numpy as np
 
 from vehicle_nlos.errors import GeometryError
-from vehicle_nlos.geometry import GroundSampler, PixelMaps, as_homography, front_sign
+from vehicle_nlos.geometry import GroundSampler, as_homography, front_sign
 
 _ROW = 256  # texels per row of the remap maps (cv2.remap takes at most 32767 columns)
 
 
 @dataclass(slots=True)
-class _Texels:
-    """Where the texels fall in the image for one homography."""
+class TexelMaps:
+    """Where the texels fall in the image for one homography: `GroundRaster.compute_maps` makes them,
+    `GroundRaster.adopt` takes ones made elsewhere (the stabiliser's tracker process)."""
 
     H: np.ndarray
     map_u: np.ndarray  # (rows, _ROW) float32 image columns of the texels in view, crop coordinates
@@ -77,6 +81,17 @@ class _Texels:
     counts: np.ndarray  # (n_rho, n_psi) int32 weights: image pixels per cell, at least 1 where a texel is seen
     n_pixels: int  # image pixels the texels in view cover
 
+    def to_parts(self) -> tuple[dict[str, np.ndarray], dict[str, object]]:
+        """``(arrays, meta)`` that `from_parts` makes these maps again from (the tracker process's ring)."""
+        return ({"map_u": self.map_u, "map_v": self.map_v, "cell": self.cell, "inv_texels": self.inv_texels,
+                 "counts": self.counts}, {"H": self.H, "crop": self.crop, "n": self.n, "n_pixels": self.n_pixels})
+
+    @classmethod
+    def from_parts(cls, arrays: dict[str, np.ndarray], meta: dict[str, object]) -> TexelMaps:
+        """The maps `to_parts` gave ``arrays`` and ``meta`` of (``arrays`` are the maps' own: not copied)."""
+        return cls(map_u=arrays["map_u"], map_v=arrays["map_v"], cell=arrays["cell"].astype(np.intp, copy=False),
+                   inv_texels=arrays["inv_texels"], counts=arrays["counts"], **meta)
+
 
 @dataclass
 class GroundRaster(GroundSampler):
@@ -86,11 +101,11 @@ class GroundRaster(GroundSampler):
     _X: np.ndarray = field(init=False, repr=False)  # (T,) ground X of the region's texel centres
     _Y: np.ndarray = field(init=False, repr=False)  # (T,) ground Y
     _cells: np.ndarray = field(init=False, repr=False)  # (T,) intp cell of each texel
-    _texels: _Texels | None = field(init=False, default=None, repr=False)
+    _texels: TexelMaps | None = field(init=False, default=None, repr=False)
 
     def __post_init__(self) -> None:
-        if not 0.0005 <= self.texel_m <= 0.1:
-            raise GeometryError(f"texel size {self.texel_m!r} m: expected 0.0005-0.1 m")
+        if not 0.002 <= self.texel_m <= 0.1:  # finer: millions of texels (3 m region), for no pixel that small
+            raise GeometryError(f"texel size {self.texel_m!r} m: expected 0.002-0.1 m")
         if self.block != 1:
             raise GeometryError("a ground raster samples texels, not pixel blocks (block must be 1)")
         super().__post_init__()
@@ -104,11 +119,20 @@ class GroundRaster(GroundSampler):
         self._cells = self.grid.cell_index(psi, rho[inside], inside=True)
         self._X, self._Y = np.ascontiguousarray(X[inside]), np.ascontiguousarray(Y[inside])
 
-    def compute_maps(self, H: np.ndarray) -> PixelMaps:
-        raise GeometryError("a ground raster has no pixel-to-cell maps (its texels are fixed)")
+    def maps_parts(self) -> tuple[tuple[str, int, type], ...]:
+        """``(name, most elements, dtype)`` of each array of `compute_maps`'s maps' `TexelMaps.to_parts`."""
+        texels, cells = self._X.size, self.grid.n_psi * self.grid.n_rho
+        padded = -(-texels // _ROW) * _ROW
+        return (("map_u", padded, np.float32), ("map_v", padded, np.float32), ("cell", texels, np.int32),
+                ("inv_texels", cells, np.float64), ("counts", cells, np.int32))
 
-    def adopt(self, maps: PixelMaps) -> None:
-        raise GeometryError("a ground raster has no pixel-to-cell maps to adopt")
+    def adopt(self, maps: TexelMaps) -> None:
+        """Use ``maps`` (from `compute_maps` of a raster made alike) for the next sample of ``maps.H``;
+        maps of the ``H`` already cached are ignored, as in `GroundSampler.adopt`."""
+        if not isinstance(maps, TexelMaps) or maps.inv_texels.size != self.grid.n_psi * self.grid.n_rho:
+            raise GeometryError(f"{type(maps).__name__} do not fit this raster's {self.grid.shape} grid of texels")
+        if self._texels is None or not np.array_equal(self._texels.H, maps.H):
+            self._texels = maps
 
     def counts(self, H: np.ndarray) -> np.ndarray:
         """Image pixels per cell, ``(n_rho, n_psi)`` int32, for homography ``H`` (module doc: Counts)."""
@@ -131,16 +155,17 @@ class GroundRaster(GroundSampler):
         values = np.where(mask, (sums * t.inv_texels).reshape(self.grid.shape), 0.0).astype(np.float32)
         return values, mask, t.n_pixels
 
-    def _texels_for(self, H: np.ndarray) -> _Texels:
-        H = as_homography(H)
+    def _texels_for(self, H: np.ndarray) -> TexelMaps:
+        H = np.asarray(H, dtype=np.float64)
         t = self._texels
         if t is not None and np.array_equal(t.H, H):
             return t
-        self._texels = t = self._place(H)
+        self._texels = t = self.compute_maps(H)
         return t
 
-    def _place(self, H: np.ndarray) -> _Texels:
-        """Pixel positions, validity and counts of the texels under ``H``."""
+    def compute_maps(self, H: np.ndarray) -> TexelMaps:
+        """Pixel positions, validity and counts of the texels under ``H`` (what a new ``H`` costs), not cached."""
+        H = as_homography(H)
         h, w = self.image_shape
         G = np.linalg.inv(H)
         X, Y = self._X, self._Y
@@ -169,5 +194,5 @@ class GroundRaster(GroundSampler):
                 for c, o in ((u, u0), (v, v0))]
         with np.errstate(divide="ignore"):
             inv = np.where(texels > 0, 1.0 / texels, 0.0)
-        return _Texels(H=H.copy(), map_u=maps[0], map_v=maps[1], crop=(v0, v1, u0, u1), n=int(idx.size),
+        return TexelMaps(H=H.copy(), map_u=maps[0], map_v=maps[1], crop=(v0, v1, u0, u1), n=int(idx.size),
                        cell=cell, inv_texels=inv, counts=counts, n_pixels=int(round(float(pixels.sum()))))

@@ -1,7 +1,8 @@
 """`TrackerProcess`: the stabiliser's tracking, and the ground maps of what it finds, in a child process.
 
-Why: in replay the stabiliser's tracking (`stabilize.Stabilizer`) and the pixel-to-cell maps of
-each new homography (`geometry.GroundSampler.compute_maps`) are two thirds of the CPU time per
+Why: in replay the stabiliser's tracking (`stabilize.Stabilizer`) and the ground sampler's maps of
+each new homography (`geometry.GroundSampler.compute_maps`, or the texels of
+`ground_raster.GroundRaster.compute_maps`) are two thirds of the CPU time per
 frame, and everything else waits for them. With the executor's lookahead
 (`Node.create_subscription(..., lookahead=)`), the stabiliser node hands frame k+1 to this
 process as soon as it is decoded, and samples frame k with its maps and runs the rest of the
@@ -37,38 +38,34 @@ import sys
 import tempfile
 import traceback
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from multiprocessing.connection import Connection
 
 import cv2
 import numpy as np
 
 from vehicle_nlos.geometry import GroundSampler, PixelMaps
+from vehicle_nlos.ground_raster import TexelMaps
 from vehicle_nlos.heap import keep_freed_memory
 from vehicle_nlos.stabilize import StabConfig, StabResult, Stabilizer
 
 SLOTS = 3  # frames in flight: the replay has two outstanding (the one delivered, the one looked ahead)
 _START_TIMEOUT_S = 60.0  # a new interpreter imports numpy and OpenCV first
 _ALIGN = 64
+Maps = PixelMaps | TexelMaps  # what a sampler's compute_maps makes
 
 
 @dataclass(frozen=True)
 class _Layout:
-    """Byte layout of the shared ring: per slot a frame and the maps of its homography (crop-sized maxima)."""
+    """Byte layout of the shared ring: per slot a frame and the maps of its homography (their maxima)."""
 
     shape: tuple[int, int]
-    grid: tuple[int, int]  # the sampler's grid shape ((0, 0): no sampler, no maps)
-
-    @property
-    def cells(self) -> int:
-        return self.grid[0] * self.grid[1]
+    maps: tuple[tuple[str, int, type], ...]  # the sampler's `maps_parts` (none: no sampler, no maps)
 
     @property
     def parts(self) -> tuple[tuple[str, int, type], ...]:
         """(name, elements, dtype) of each part of a slot."""
-        n = self.shape[0] * self.shape[1]
-        return (("frame", n, np.uint8), ("inside", n, np.bool_), ("cell", n, np.int32),
-                ("counts", self.cells, np.int32), ("inv_counts", self.cells, np.float32))
+        return (("frame", self.shape[0] * self.shape[1], np.uint8), *self.maps)
 
     @property
     def slot_bytes(self) -> int:
@@ -99,7 +96,7 @@ def _shared_file() -> int:
 
 
 class TrackerProcess:
-    """A `Stabilizer` and a `GroundSampler`'s pixel maps in a child process: `setup`, `submit`, `result`.
+    """A `Stabilizer` and a `GroundSampler`'s maps in a child process: `setup`, `submit`, `result`.
 
     The child starts at once (its imports overlap the caller's start-up) and waits for `setup`.
     """
@@ -122,16 +119,15 @@ class TrackerProcess:
 
     def setup(self, H0: np.ndarray, image_shape: tuple[int, ...], config: StabConfig | None = None,
               sampler: GroundSampler | None = None) -> None:
-        """Make the child's ``Stabilizer(H0, image_shape, config)`` and, given the caller's ``sampler``,
-        one made alike whose maps come back with each result."""
+        """Make the child's ``Stabilizer(H0, image_shape, config)`` and, given the caller's ``sampler``
+        (a `GroundSampler` or a subclass, e.g. `ground_raster.GroundRaster`), one made alike whose
+        maps (its `compute_maps`) come back with each result."""
         if self.layout is not None:
             raise RuntimeError("tracker process: already set up")
-        grid = sampler.grid.shape if sampler is not None else (0, 0)
-        self.layout = layout = _Layout((int(image_shape[0]), int(image_shape[1])), grid)
-        made_like = None if sampler is None else {  # the sampler's constructor arguments, H0 and the shape aside
-            "region": sampler.region, "cell_size": sampler.cell_size, "psi_bins": sampler.psi_bins,
-            "min_psi_bins": sampler.min_psi_bins, "min_visible": sampler.min_visible,
-            "block": sampler.block}
+        parts = sampler.maps_parts() if sampler is not None else ()
+        self.layout = layout = _Layout((int(image_shape[0]), int(image_shape[1])), parts)
+        made_like = None if sampler is None else (type(sampler), {  # its constructor's arguments but H0, shape
+            f.name: getattr(sampler, f.name) for f in fields(sampler) if f.init and f.name not in ("image_shape", "H0")})
         size = SLOTS * layout.slot_bytes
         os.ftruncate(self._fd, size)
         self._map = mmap.mmap(self._fd, size)
@@ -158,7 +154,7 @@ class TrackerProcess:
         self._outstanding.append(slot)
         self.frames += 1
 
-    def result(self) -> tuple[StabResult, PixelMaps | None]:
+    def result(self) -> tuple[StabResult, Maps | None]:
         """The oldest outstanding frame's result and the sampler maps of its homography (waits for them).
 
         The maps are None when the result is invalid, when there is no sampler, or when the
@@ -176,12 +172,10 @@ class TrackerProcess:
             self._outstanding.popleft()
         if maps is None:
             return r, None
-        H, box, n, block = maps  # the arrays are in the slot: copied out, the slot is the next frame's
+        kind, meta, shapes = maps  # the arrays are in the slot: copied out, the slot is the next frame's
         v = self._slots[slot]
-        crop = (box[1] - box[0], box[3] - box[2])
-        return r, PixelMaps(H=H, box=box, inside=v["inside"][:crop[0] * crop[1]].reshape(crop).copy(),
-                            cell=v["cell"][:n].astype(np.intp), counts=v["counts"].reshape(self.layout.grid).copy(),
-                            inv_counts=v["inv_counts"].copy(), block=block)
+        return r, kind.from_parts({name: v[name][:int(np.prod(shape))].reshape(shape).copy()
+                                   for name, shape in shapes.items()}, meta)
 
     def _take(self, timeout_s: float | None) -> object:
         try:
@@ -222,9 +216,12 @@ class _Child:
         self.ring = mmap.mmap(fd, SLOTS * self.layout.slot_bytes)
         self.slots = self.layout.views(self.ring)
         self.tracker = Stabilizer(H0, self.layout.shape, config)
-        self.sampler = GroundSampler(image_shape=self.layout.shape, H0=H0, **made_like) if made_like else None
-        if self.sampler is not None and self.sampler.grid.shape != self.layout.grid:
-            raise RuntimeError(f"the child's grid is {self.sampler.grid.shape}, the parent's {self.layout.grid}")
+        self.sampler = None
+        if made_like is not None:
+            kind, kwargs = made_like
+            self.sampler = kind(image_shape=self.layout.shape, H0=H0, **kwargs)
+            if self.sampler.maps_parts() != self.layout.maps:
+                raise RuntimeError(f"the child's maps are {self.sampler.maps_parts()}, the parent's {self.layout.maps}")
         self.last_H: np.ndarray | None = None
 
     def answer(self, slot: int, has_frame: bool, dropped: int, reason: str) -> tuple:
@@ -237,12 +234,11 @@ class _Child:
             return r, None
         self.last_H = r.H
         m = self.sampler.compute_maps(r.H)
+        arrays, meta = m.to_parts()
         v = self.slots[slot]
-        v["inside"][:m.inside.size] = m.inside.reshape(-1)
-        v["cell"][:m.cell.size] = m.cell
-        v["counts"][:] = m.counts.reshape(-1)
-        v["inv_counts"][:] = m.inv_counts
-        return r, (m.H, m.box, int(m.cell.size), m.block)
+        for name, a in arrays.items():
+            v[name][:a.size] = a.reshape(-1)
+        return r, (type(m), meta, {name: a.shape for name, a in arrays.items()})
 
 
 def _serve(conn: Connection, fd: int) -> None:

@@ -18,10 +18,13 @@ stabilizer:
     # sample through square texels of this size fixed on the floor, warped from each frame (bilinear), instead
     # of binning image pixels by their centres (vehicle_nlos/ground_raster.py): on a moving camera the pixel grid
     # slides over the floor texture and the cells' means jump with it (moving_empty: residual per 2-deg psi
-    # group 0.48 -> 0.20 grey at 1 cm texels; parked_empty 0.087 -> 0.081). At 0.005, bench/detection: in time
-    # 3/15 (2/15 binning pixels), median lead +0.27 s (-0.10), negatives 10/10; bench/detection_starts: 12/60
-    # in time (4/60) but 39/40 negative runs clean (40/40: moving_standing from 0.3 s went to APPROACHING at
-    # 6.50 s), so it stays off until that is understood
+    # group 0.48 -> 0.20 grey at 1 cm texels; parked_empty 0.087 -> 0.081). bench/detection: in time 3/15 at
+    # 0.005 and at 0.01 (2/15 binning pixels), median lead +0.27 / +0.12 s (-0.10), negatives 10/10;
+    # bench/detection_starts: 12/60 / 10/60 in time (4/60) but 39/40 / 38/40 negative runs clean (40/40:
+    # moving_standing from 0.3 s, moving_walking_away from 0.2 and 0.3 s went to APPROACHING), so it stays off.
+    # Cost (the texels of a new homography are placed in the tracker process): a 640x360 moving replay runs at
+    # ~0.85x the frame rate of binning pixels at 0.01, ~0.5x at 0.005 (placing 280k texels, ~7 ms, then bounds
+    # the tracker process)
     sample_raster_m: 0.0    # 0: bin pixels
     # track, and map the ground pixels of each new homography, in a child process
     # (vehicle_nlos/stabilize_process.py): launch/replay.launch.yaml sets it, so the deterministic
