@@ -91,19 +91,25 @@ def test_results_are_the_in_process_ones_to_the_bit(drive):
     assert got[30][0].reason == "test gap"
 
 
+def _results_one_by_one(H0: np.ndarray, frames: list[np.ndarray], sampler: GroundSampler) -> list[tuple]:
+    """``(result, maps)`` of each frame from a tracker process with ``sampler``, one frame outstanding at a time."""
+    tp = _process(H0, frames[0].shape, StabConfig(), sampler)
+    try:
+        results = []
+        for f in frames:
+            tp.submit(f)
+            results.append(tp.result())
+    finally:
+        tp.close()
+    return results
+
+
 def test_the_maps_of_a_sampler_in_pixel_blocks_come_back_in_blocks(drive):
     """A sampler summing 2x2 blocks (a wide camera's) is made alike in the child: its maps are the
     in-process ones and sample the same."""
     H0, frames = drive
     sampler = GroundSampler(Region(), frames[0].shape, H0, block=2)
-    tp = _process(H0, frames[0].shape, StabConfig(), sampler)
-    try:
-        results = []
-        for f in frames[:6]:
-            tp.submit(f)
-            results.append(tp.result())
-    finally:
-        tp.close()
+    results = _results_one_by_one(H0, frames[:6], sampler)
     fed = GroundSampler(Region(), frames[0].shape, H0, block=2)
     for (r, maps), f in zip(results[1:], frames[1:6]):
         assert r.valid and maps.block == 2
@@ -120,14 +126,7 @@ def test_a_ground_raster_is_made_alike_in_the_child_and_its_texel_maps_come_back
     placed there, come back with each result, and sample as the caller's own would."""
     H0, frames = drive
     raster = GroundRaster(Region(0.4, 2.5), frames[0].shape, H0, texel_m=0.01, psi_bins=200)
-    tp = _process(H0, frames[0].shape, StabConfig(), raster)
-    try:
-        results = []
-        for f in frames[:6]:
-            tp.submit(f)
-            results.append(tp.result())
-    finally:
-        tp.close()
+    results = _results_one_by_one(H0, frames[:6], raster)
     fed = GroundRaster(Region(0.4, 2.5), frames[0].shape, H0, texel_m=0.01, psi_bins=200)
     for (r, maps), f in zip(results[1:], frames[1:6]):
         assert r.valid and isinstance(maps, TexelMaps)
