@@ -88,6 +88,26 @@ def test_bad_param_override_is_one_clear_line(capsys) -> None:
     assert "no_such_param" in err and "detector" in err
 
 
+def test_progress_bar_counts_frames_against_the_video_and_ends_on_its_own_line(capsys) -> None:
+    """On a terminal the replay redraws one line on stderr (frames done of those in the replayed span,
+    frames/s, time left) and ends it; `ProgressBar` without a total counts frames alone."""
+    from vehicle_nlos.progress import ProgressBar
+
+    result = replay(DRIVE, start=8.0, duration=1.0, progress=True)
+    err = capsys.readouterr().err
+    assert result.frames == 30
+    draws = err.split("\r")[1:]
+    assert len(draws) == 4 and all(d.startswith("replay parked_approach [") for d in draws)  # 10, 20, 30, end
+    assert "10/30" in draws[0] and "fps" in draws[0] and "s left" in draws[0]  # of the span, not the video's 300
+    assert "30/30" in draws[-1] and "#" * 30 in draws[-1] and err.endswith("\n")
+    result = replay(DRIVE, start=9.5, progress=True)  # to the end of the video
+    assert result.frames == 15 and capsys.readouterr().err.split("\r")[1].count("/15 ") == 1
+    bar = ProgressBar("bag")
+    bar(7, None)
+    bar.close()
+    assert capsys.readouterr().err.startswith("\rbag 7 frames ")
+
+
 def test_realtime_is_paced_to_drive_time() -> None:
     """--realtime never runs ahead of the drive's own clock (a lower bound: a slow machine may lag)."""
     result = replay(DRIVE, realtime=True, duration=1.0)

@@ -126,6 +126,27 @@ def test_cli_renders_and_reports_bad_scenarios(tmp_path, capsys):
     assert "bad.yaml" in err and "people[0].path" in err
 
 
+def test_cli_renders_every_scenario_of_a_root_with_a_progress_bar(tmp_path, capsys):
+    """``sim --all ROOT`` renders each ROOT/scenarios/*.yaml into ROOT/<name>/, drawing a bar per drive;
+    a root without scenarios, or a scenario given as well, is one clear error."""
+    (tmp_path / "scenarios").mkdir()
+    for name in ("one", "two"):
+        _tiny(tmp_path / "scenarios", name=name)
+    assert main(["sim", "--all", str(tmp_path), "--frames", "3"]) == 0
+    for name in ("one", "two"):
+        assert drive_format.load_truth(tmp_path / name / "truth.json").frames == 3
+    err = capsys.readouterr().err
+    assert "3/3" in err and err.count("\n") == 2  # one bar per drive, each closed with its line
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert main(["sim", "--all", str(empty)]) == 2
+    assert "scenarios" in capsys.readouterr().err
+    assert main(["sim", str(_tiny(tmp_path)), "--all", str(tmp_path)]) == 2
+    assert "not both" in capsys.readouterr().err
+    assert main(["sim", str(_tiny(tmp_path))]) == 2
+    assert "OUTDIR" in capsys.readouterr().err
+
+
 @pytest.mark.parametrize("text, key", [
     ("expect: maybe\n", "expect"),
     ("expect: negative\ncamera: {widht: 3}\n", "camera.widht"),

@@ -10,8 +10,9 @@ from typing import TextIO
 class ProgressBar:
     """``bar(done, total)`` redraws: frames done, frames/s, time left (total may be unknown: None)."""
 
-    def __init__(self, label: str, stream: TextIO = sys.stderr, width: int = 30) -> None:
-        self.label, self.stream, self.width = label, stream, width
+    def __init__(self, label: str, stream: TextIO | None = None, width: int = 30) -> None:
+        # sys.stderr when made, not when imported: a redirected stderr (contextlib, a test) gets the bar
+        self.label, self.stream, self.width = label, stream or sys.stderr, width
         self.start = time.monotonic()
 
     def __call__(self, done: int, total: int | None) -> None:

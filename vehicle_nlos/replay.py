@@ -124,6 +124,15 @@ def frame_count(d: drive_format.Drive) -> int | None:
     return n if n > 0 else None
 
 
+def _frames_in_span(n: int | None, fps: float | None, start: float, duration: float | None) -> int | None:
+    """Of ``n`` frames at ``fps``, those stamped in ``[start, start + duration)`` (what the replay publishes)."""
+    if n is None or fps is None:
+        return n
+    first = math.ceil(start * fps - 1e-6)
+    end = n if duration is None else min(n, math.ceil((start + duration) * fps - 1e-6))
+    return max(0, end - first)
+
+
 def replay(drive_path: str | Path, *, can_log: str | Path | None = None, out: str | Path | None = None,
            realtime: bool = False, start: float = 0.0, duration: float | None = None,
            params: list[str] | tuple[str, ...] = (), progress: bool = False,
@@ -174,7 +183,8 @@ def replay(drive_path: str | Path, *, can_log: str | Path | None = None, out: st
         from vehicle_nlos.progress import ProgressBar
 
         bar = ProgressBar(f"replay {d.path.parent.name}")
-    total = frame_count(d) if bar else None
+    total = _frames_in_span(frame_count(d), d.fps, start, duration) if bar else None
+    drawn = 0
     wall0 = time.perf_counter()
     try:
         executor.start()
@@ -183,7 +193,8 @@ def replay(drive_path: str | Path, *, can_log: str | Path | None = None, out: st
                 lag = (frames.last_stamp - frames.first_stamp) - (time.perf_counter() - wall0)
                 if lag > 0:
                     time.sleep(lag)
-            if bar and frames.n % 10 == 0:
+            if bar and frames.n % 10 == 0 and frames.n != drawn:  # each 10th frame once (a frame is many steps)
+                drawn = frames.n
                 bar(frames.n, total)
     finally:
         executor.stop()
