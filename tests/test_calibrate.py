@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -124,6 +126,35 @@ def test_calibrate_refuses_a_malformed_or_non_finite_point(drive_copy, capsys, p
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "'--point'" in err and "U,V,X,Y" in err, err
     assert drive_copy.read_bytes() == before
+
+
+@pytest.mark.parametrize("args, words", [
+    (["--height", "1.3", "--pitch", "15", "--corner", "300,300", "--wall", "300,300"], "same floor point"),
+    ([a for p in ("100,400,1,-1", "200,400,2,-1", "300,400,3,-1", "400,400,4,-1") for a in ("--point", p)],
+     "degenerate"),
+    (["--height", "1.3", "--pitch", "15", "--corner", "300,5", "--wall", "200,300"], "horizon")])
+def test_calibrate_refuses_geometry_that_gives_no_homography_and_writes_nothing(drive_copy, capsys, args, words):
+    """A wall pixel on the corner, four points in a row, a corner above the horizon: one line saying
+    so, exit 2, drive.yaml untouched."""
+    before = drive_copy.read_bytes()
+    assert main(["calibrate", str(drive_copy), *args]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and words in err, err
+    assert drive_copy.read_bytes() == before
+
+
+def test_calibrate_from_mounting_needs_intrinsics(drive_copy, capsys):
+    """Without camera.K in the drive, mounting needs --K: the error names the key and the drive."""
+    d = drive.load(drive_copy)
+    d.camera = replace(d.camera, K=None)
+    drive.save(d)
+    before = drive_copy.read_bytes()
+    assert main(["calibrate", str(drive_copy), *MOUNTING]) == 2
+    err = capsys.readouterr().err
+    assert "camera.K" in err and "--K" in err and str(drive_copy) in err, err
+    assert drive_copy.read_bytes() == before
+    assert main(["calibrate", str(drive_copy), *MOUNTING, "--K", "680,680,320,180"]) == 0
+    assert drive_copy.read_bytes() != before
 
 
 def test_calibrate_checks_every_output_before_writing_any(drive_copy, tmp_path, capsys):
