@@ -76,6 +76,10 @@ def test_homography_is_taken_at_any_scale_and_camera_in_common_spellings(tmp_pat
     (lambda d: d.update(camera={"K": [1, 2, 3]}), "camera.K"),
     (lambda d: d.update(corner={"image_to_ground": [[1e-6, 2e-6, 0], [2e-6, 4e-6, 0], [0, 0, 1e-6]]}),
      "corner.image_to_ground"),  # singular, however small
+    (lambda d: d.update(corner={"image_to_ground": [["a", 0, 0], [0, 1, 0], [0, 0, 1]]}), "corner.image_to_ground"),
+    (lambda d: d.update(video=7), "video"),
+    (lambda d: d.update(video=""), "video"),
+    (lambda d: d.update(camera="webcam"), "camera"),
 ])
 def test_malformed_drive_names_file_and_key(tmp_path: Path, mutate, key: str) -> None:
     doc = base()
@@ -105,6 +109,20 @@ def test_not_yaml_and_not_mapping(tmp_path: Path) -> None:
     path.write_text("- 1\n")
     with pytest.raises(DriveFormatError, match="mapping"):
         drive.load(path)
+    with pytest.raises(DriveFormatError, match="no such drive file") as err:
+        drive.load(tmp_path / "nowhere.yaml")
+    assert "nowhere.yaml" in str(err.value)
+
+
+@pytest.mark.parametrize("text, words", [(None, "no such truth file"), ("{ 'fps':", "malformed truth"),
+                                         ("[1, 2]", "not a mapping")])
+def test_a_missing_or_unreadable_truth_names_the_file(tmp_path: Path, text: str | None, words: str) -> None:
+    path = tmp_path / "truth.json"
+    if text is not None:
+        path.write_text(text)
+    with pytest.raises(DriveFormatError, match=words) as err:
+        drive.load_truth(path)
+    assert str(path) in str(err.value)
 
 
 def test_truth_loads_per_frame_homography(tmp_path: Path) -> None:
