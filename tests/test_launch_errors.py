@@ -72,6 +72,10 @@ CASES = {
     "group of a scalar": ("launch:\n- group: front\n", "launch[0].group", "a group holds a list of actions"),
     "list where a value belongs": ("launch:\n- arg: {name: [a, b]}\n", "launch[0].arg.name",
                                    "expected a single value"),
+    "action body not a mapping": ("launch:\n- node: idle\n", "launch[0].node", "'node' needs a mapping"),
+    "empty substitution": ("launch:\n- let: {name: x, value: $()}\n", "launch[0].let.value", "empty substitution"),
+    "substitution with too many words": ("launch:\n- let: {name: x, value: $(var a b)}\n", "launch[0].let.value",
+                                         "bad substitution"),
 }
 
 
@@ -92,6 +96,24 @@ def test_unknown_command_line_argument(tmp_path):
     f.write_text("launch:\n- arg: {name: fps, default: '30'}\n")
     with pytest.raises(LaunchError, match="unknown launch argument 'fsp'.*one of: fps"):
         load_launch(f, ["fsp:=10"])
+
+
+def test_overrides_and_arguments_are_not_taken_for_each_other(tmp_path):
+    """``node.key:=v`` among launch arguments, or ``name:=v`` among parameter overrides, names itself."""
+    from vehicle_nlos.runtime import apply_overrides
+
+    f = tmp_path / "a.launch.yaml"
+    f.write_text("launch:\n- arg: {name: fps, default: '30'}\n" + NODE)
+    with pytest.raises(LaunchError, match="'idle.gain' is a parameter override, not a launch argument"):
+        load_launch(f, ["idle.gain:=2"])
+    with pytest.raises(LaunchError, match="'fps:=...' is not a parameter override"):
+        apply_overrides(load_launch(f), ["fps:=10"])
+
+
+def test_an_empty_launch_list_launches_nothing(tmp_path):
+    f = tmp_path / "a.launch.yaml"
+    f.write_text("launch:\n")
+    assert load_launch(f) == []
 
 
 def test_bad_assignment_syntax():
