@@ -24,7 +24,7 @@ from vehicle_nlos import msgs
 from vehicle_nlos.camera import source_for_drive
 from vehicle_nlos.errors import GeometryError, ParameterError
 from vehicle_nlos.geometry import GroundSampler, Region, as_homography, block_for
-from vehicle_nlos.ground_raster import GroundRaster
+from vehicle_nlos.ground_raster import TEXEL_RANGE_M, GroundRaster
 from vehicle_nlos.runtime import Node, Param
 from vehicle_nlos.stabilize import StabConfig, StabResult, Stabilizer as Tracker
 from vehicle_nlos.stabilize_process import TrackerProcess
@@ -131,6 +131,9 @@ class Stabilizer(Node):
         self.H0 = self._first_homography()
         self.region = Region(self.param("rho_min"), self.param("rho_max"))
         self.config = StabConfig.from_params({name: self.param(name) for name in _TRACKING})
+        raster, (lo, hi) = self.param("sample_raster_m"), TEXEL_RANGE_M
+        if raster and not lo <= raster <= hi:
+            raise self.param_error("sample_raster_m", f"{raster} m", f"0 (bin pixels) or a texel of {lo}-{hi} m")
         self.tracker: Tracker | TrackerProcess | None = None
         self.sampler: GroundSampler | None = None
         self.frames = 0

@@ -561,6 +561,18 @@ def test_node_needs_a_first_homography():
         ex.start()
 
 
+def test_node_refuses_a_texel_too_fine_to_sample_at_start():
+    """``sample_raster_m`` between 0 and 2 mm: a parameter error at start naming the key and the range
+    (it was refused at the first frame, as an unusable observation region, in the log only)."""
+    from vehicle_nlos.nodes.stabilizer import Stabilizer as Node
+    from vehicle_nlos.runtime import DeterministicExecutor
+
+    ex = DeterministicExecutor()
+    ex.add_node(Node("stabilizer", params={"image_to_ground": np.eye(3).ravel().tolist(), "sample_raster_m": 0.001}))
+    with pytest.raises(ParameterError, match="sample_raster_m.*0 \\(bin pixels\\) or a texel of 0.002-0.1 m"):
+        ex.start()
+
+
 def _decoded(d: drive_format.Drive) -> tuple[list[np.ndarray], list[np.ndarray], np.ndarray]:
     """Grey frames (OpenCV decode), true homographies, and M taking them to the drive's calibrated H0.
 

@@ -64,6 +64,7 @@ from vehicle_nlos.errors import GeometryError
 from vehicle_nlos.geometry import GroundSampler, as_homography, front_sign
 
 _ROW = 256  # texels per row of the remap maps (cv2.remap takes at most 32767 columns)
+TEXEL_RANGE_M = (0.002, 0.1)  # finer: millions of texels over a 3 m region, for no pixel footprint that small
 
 
 @dataclass(slots=True)
@@ -104,8 +105,9 @@ class GroundRaster(GroundSampler):
     _texels: TexelMaps | None = field(init=False, default=None, repr=False)
 
     def __post_init__(self) -> None:
-        if not 0.002 <= self.texel_m <= 0.1:  # finer: millions of texels (3 m region), for no pixel that small
-            raise GeometryError(f"texel size {self.texel_m!r} m: expected 0.002-0.1 m")
+        lo, hi = TEXEL_RANGE_M
+        if not lo <= self.texel_m <= hi:
+            raise GeometryError(f"texel size {self.texel_m!r} m: expected {lo}-{hi} m")
         if self.block != 1:
             raise GeometryError("a ground raster samples texels, not pixel blocks (block must be 1)")
         super().__post_init__()
