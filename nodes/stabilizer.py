@@ -2,7 +2,8 @@
 
 Subscribes ``camera/image_raw`` (`Image`, mono8 or bgr8), publishes ``ground/patch``
 (`GroundPatch`) for every frame. The tracking is `vehicle_nlos.stabilize.Stabilizer`
-(pure), the resampling of the observation region `vehicle_nlos.geometry.GroundSampler`;
+(pure), the resampling of the observation region `vehicle_nlos.geometry.GroundSampler` (or, with
+``sample_raster_m``, `vehicle_nlos.ground_raster.GroundRaster`);
 this shell maps parameters and messages. The first frame's homography is the
 ``image_to_ground`` parameter (9 floats) or, when that is empty, the ``drive``'s
 ``corner.image_to_ground``. An invalid image, a lost track or a region the camera
@@ -121,7 +122,7 @@ class Stabilizer(Node):
         "sample_raster_m": Param(0.0, "sample the ground through texels of this size fixed on the floor (m; 0: "
                                       "bin image pixels by their centres): a moving camera's floor texture stays "
                                       "in its cells (ground_raster.py)", min=0.0, max=0.1),
-        "tracker_process": Param(False, "track (and map each new homography's ground pixels) in a child "
+        "tracker_process": Param(False, "track (and make each new homography's ground maps) in a child "
                                         "process; on the deterministic executor (replay) it works on the next "
                                         "frame while this one goes through the graph"),
         **{name: _param(name) for name in _TRACKING},

@@ -26,7 +26,7 @@ stabilizer:
     # ~0.85x the frame rate of binning pixels at 0.01, ~0.5x at 0.005 (placing 280k texels, ~7 ms, then bounds
     # the tracker process)
     sample_raster_m: 0.0    # 0: bin pixels
-    # track, and map the ground pixels of each new homography, in a child process
+    # track, and make the ground maps (pixels or texels) of each new homography, in a child process
     # (vehicle_nlos/stabilize_process.py): launch/replay.launch.yaml sets it, so the deterministic
     # executor's lookahead tracks frame k+1 there while frame k goes through the graph (same outputs);
     # live it would only add a round trip per frame
