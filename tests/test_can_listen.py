@@ -141,6 +141,13 @@ def test_listen_errors_are_one_line(tmp_path, capsys):
     assert "no message 'NOPE'" in capsys.readouterr().err
     assert cli.main(["listen", "--interface", "virtual", "--channel", "x", "--duration", "-1"]) == 2  # once: forever
     assert "--duration" in capsys.readouterr().err
+    assert cli.main(["listen", "--log", str(bad), "--timeout-factor", "1"]) == 2  # the cycle itself: always late
+    assert "--timeout-factor" in capsys.readouterr().err
+    other = tmp_path / "frames.txt"
+    other.write_text("(0.000000) vcan0 2A0#0000000000000000\n")
+    assert cli.main(["listen", "--log", str(other)]) == 2
+    err = capsys.readouterr().err
+    assert "frames.txt" in err and "candump -L" in err
 
 
 def test_listen_live_on_a_virtual_bus(codec, capsys):
