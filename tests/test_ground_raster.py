@@ -61,7 +61,9 @@ def test_a_right_hand_corner_samples_the_mirror_image_alike():
     a, ma, na = left.sample(image, H0)
     b, mb, nb = right.sample(np.ascontiguousarray(image[:, ::-1]), H0 @ flip)
     assert np.array_equal(ma, mb) and na == nb
-    np.testing.assert_allclose(a, b, atol=0.01)  # remap interpolates at 1/32 px: mirrored fractions round apart
+    # remap interpolates at 1/32 px, and mirrored float32 positions can round to neighbouring 32nds: on this
+    # white-noise image (std 46 grey) cells differ by up to ~0.01 grey (median 0.001); a wrong flip by tens
+    np.testing.assert_allclose(a, b, atol=0.02)
 
 
 def test_a_camera_sliding_over_a_textured_floor_keeps_its_cells_steady():

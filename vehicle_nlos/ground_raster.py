@@ -119,7 +119,7 @@ class GroundRaster(GroundSampler):
         inside = (rho >= r.rho_min) & (rho <= r.rho_max)
         psi = np.arctan2(X[inside], -Y[inside])
         self._cells = self.grid.cell_index(psi, rho[inside], inside=True)
-        self._X, self._Y = np.ascontiguousarray(X[inside]), np.ascontiguousarray(Y[inside])
+        self._X, self._Y = (np.ascontiguousarray(c[inside], dtype=np.float32) for c in (X, Y))
 
     def maps_parts(self) -> tuple[tuple[str, int, type], ...]:
         """``(name, most elements, dtype)`` of each array of `compute_maps`'s maps' `TexelMaps.to_parts`."""
@@ -169,7 +169,7 @@ class GroundRaster(GroundSampler):
         """Pixel positions, validity and counts of the texels under ``H`` (what a new ``H`` costs), not cached."""
         H = as_homography(H)
         h, w = self.image_shape
-        G = np.linalg.inv(H)
+        G = np.linalg.inv(H).astype(np.float32)  # float32 throughout: positions to ~1e-4 px, half the time
         X, Y = self._X, self._Y
         wt = G[2, 0] * X + G[2, 1] * Y + G[2, 2]  # row by row: a (3, 3) @ (3, T) product was 8x slower
         with np.errstate(divide="ignore", invalid="ignore"):
@@ -186,13 +186,13 @@ class GroundRaster(GroundSampler):
             u0 = v0 = u1 = v1 = 0
         # pixels a texel covers: its area over the ground footprint of a pixel there, |det H| / w^3, where
         # w = H[2] . (u, v, 1) is 1 / wt for the pixel G maps the texel to
-        r = np.abs(wt)
+        r = np.abs(wt, dtype=np.float64)
         covered = (self.texel_m ** 2 / abs(np.linalg.det(H))) / (r * r * r)
         texels = np.bincount(cell, minlength=n_cells)
         pixels = np.bincount(cell, weights=covered, minlength=n_cells)
         counts = np.where(texels > 0, np.maximum(np.rint(pixels), 1), 0).astype(np.int32).reshape(self.grid.shape)
         pad = (-idx.size) % _ROW
-        maps = [np.concatenate([c - o, np.zeros(pad)]).astype(np.float32).reshape(-1, _ROW)
+        maps = [np.concatenate([c - np.float32(o), np.zeros(pad, np.float32)]).reshape(-1, _ROW)
                 for c, o in ((u, u0), (v, v0))]
         with np.errstate(divide="ignore"):
             inv = np.where(texels > 0, 1.0 / texels, 0.0)

@@ -22,9 +22,9 @@ stabilizer:
     # 0.005 and at 0.01 (2/15 binning pixels), median lead +0.27 / +0.12 s (-0.10), negatives 10/10;
     # bench/detection_starts: 12/60 / 10/60 in time (4/60) but 39/40 / 38/40 negative runs clean (40/40:
     # moving_standing from 0.3 s, moving_walking_away from 0.2 and 0.3 s went to APPROACHING), so it stays off.
-    # Cost (the texels of a new homography are placed in the tracker process): a 640x360 moving replay runs at
-    # ~0.85x the frame rate of binning pixels at 0.01, ~0.5x at 0.005 (placing 280k texels, ~7 ms, then bounds
-    # the tracker process)
+    # Cost (the texels of a new homography are placed in the tracker process, ~1 ms at 0.01, ~3 ms for the
+    # 280k texels at 0.005): a 640x360 moving replay runs at ~0.8x the frame rate of binning pixels at 0.01,
+    # ~0.7x at 0.005
     sample_raster_m: 0.0    # 0: bin pixels
     # track, and make the ground maps (pixels or texels) of each new homography, in a child process
     # (vehicle_nlos/stabilize_process.py): launch/replay.launch.yaml sets it, so the deterministic
