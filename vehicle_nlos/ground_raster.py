@@ -169,7 +169,7 @@ class GroundRaster(GroundSampler):
         """Pixel positions, validity and counts of the texels under ``H`` (what a new ``H`` costs), not cached."""
         H = as_homography(H)
         h, w = self.image_shape
-        G = np.linalg.inv(H).astype(np.float32)  # float32 throughout: positions to ~1e-4 px, half the time
+        G = np.linalg.inv(H).astype(np.float32)  # float32: positions within 2e-4 px of float64, in 1/2-3/4 the time
         X, Y = self._X, self._Y
         wt = G[2, 0] * X + G[2, 1] * Y + G[2, 2]  # row by row: a (3, 3) @ (3, T) product was 8x slower
         with np.errstate(divide="ignore", invalid="ignore"):
