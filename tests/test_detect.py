@@ -154,6 +154,26 @@ def test_pure_noise_false_alarm_rate_is_calibrated_on_over_confident_correlated_
     assert p_fa / 5 <= np.mean(fired) <= 2.5 * p_fa  # ... yet the calibrated test fires at about the nominal rate
 
 
+@pytest.mark.parametrize("factor", [2.5, 0.4])
+def test_the_null_scale_follows_a_change_of_the_pixel_count_at_once(factor):
+    """A region that leaves the view (a car passing the corner: a sixth of the pixels, noise and reported
+    std x2.5) or grows into it (x0.4) changes the noise within frames, faster than the null calibration's
+    time constant. z is measured against the spread the Kalman variances predict for the matched filter,
+    times a calibrated ratio, so the per-frame peak |z| keeps its level: noise x2.5 took it to ~1.5x
+    (false MOTION) and x0.4 to ~0.4x (a deaf detector for seconds) when the scale of D itself was learnt."""
+    profiles = make_profiles(None, 900, seed=3)
+    change = 600  # 20 s in
+    for p in profiles[change:]:
+        p.x, p.std = p.x * factor, p.std * factor
+    dets = run(profiles)
+    before = np.median([d.snr for d in dets[change - 90:change]])
+    after = np.median([d.snr for d in dets[change + 3:change + 48]])  # the 1.5 s after it
+    assert after == pytest.approx(before, rel=0.25), (before, after)
+    assert all(d.level != A_ for d in dets)
+    if factor > 1:
+        assert all(d.level in (L, U) for d in dets[change:change + 60])
+
+
 def approach_episodes(dets) -> int:
     levels = [d.level for d in dets]
     return sum(a == A_ and b != A_ for a, b in zip(levels[1:], levels[:-1]))

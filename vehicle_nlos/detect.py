@@ -41,12 +41,21 @@ Pipeline for one profile
 4. **Calibrated test.** Compressed video makes the pixel noise correlated
    within blocks and from frame to frame, so the posterior std is over-confident
    and no formula gives the null distribution of D. It is *measured on the
-   data, online*: per bin, the running mean square of D winsorised at 2.5x its
-   current scale (so a passing target barely moves it; pooled over +-1 bin),
-   giving ``z(b) = D(b) / scale(b) ~ N(0, 1)`` under "nobody there". If the
-   whole profile's spread jumps at once (a lighting change, a stabilisation
-   slip: all bins alike) z is divided by that jump. A frame is a detection if
-   ``max_b |z(b)| > z_enter``; z_enter comes from ``p_false_alarm`` (the
+   data, online*, relative to what the model predicts: ``s(b) = sqrt(sum_j
+   S_bj^2 P_j)`` is the spread D would have from the Kalman variances alone
+   with independent bins (S the matched filter), and per bin the running mean
+   square of ``D / s`` winsorised at 2.5x its current scale (so a passing
+   target barely moves it; pooled over +-1 bin) gives ``kappa(b)``, so that
+   ``z(b) = D(b) / (kappa(b) s(b)) ~ N(0, 1)`` under "nobody there". kappa is
+   what the model misses (the correlations) and changes slowly; s follows the
+   profile's std, and so the region's pixel count, from one frame to the next.
+   A region leaving the view (a sixth of the pixels in the last second of a
+   drive past the corner) or growing into it changes the noise faster than any
+   calibration time constant: learnt on D itself, the scale lagged, and z rose
+   1.7x (false MOTION, and APPROACHING on a noise track) or fell 0.65x
+   (tested). If the whole profile's spread jumps at once (a lighting change, a
+   stabilisation slip: all bins alike) z is divided by that jump. A frame is a
+   detection if ``max_b |z(b)| > z_enter``; z_enter comes from ``p_false_alarm`` (the
    probability per frame that noise alone leaves CLEAR) by the Sidak rule over
    K independent bins, where K is measured too: the median m of the recent
    per-frame maxima satisfies ``(2 Phi(m) - 1)^K = 1/2`` (D's bins are strongly
@@ -402,12 +411,13 @@ class Detector:
         self.cfg = config or DetectorConfig()
         self.level = AlertLevel.UNAVAILABLE
         self._null_x = _NullScale(self.cfg.null_time_constant_s, 0)  # of the per-bin filtered profile
-        self._null_d = _NullScale(self.cfg.null_time_constant_s, _SMOOTH_BINS)  # of the matched-filter output
-        self._null_n = _NullScale(self.cfg.null_time_constant_s, _SMOOTH_BINS)  # of the localising filter
+        self._null_d = _NullScale(self.cfg.null_time_constant_s, _SMOOTH_BINS)  # of D over its model spread
+        self._null_n = _NullScale(self.cfg.null_time_constant_s, _SMOOTH_BINS)  # of the localising filter, alike
         self._D: np.ndarray | None = None
         self._reliable: np.ndarray | None = None  # bins used by the matched filter
         self._maxima: deque[float] = deque(maxlen=_MAXIMA)  # recent per-frame max |z|, for z_enter
         self._bearings: np.ndarray | None = None
+        self._S2: dict[tuple, np.ndarray] = {}  # `_model_spread`'s squared filter matrices, by what they were made for
         self._reset_filter(startup=True)
 
     # -- state ---------------------------------------------------------------------------
@@ -511,16 +521,33 @@ class Detector:
             # into every step across it: leave it out of the matched filter
             self._reliable = scale_x <= _UNRELIABLE * median(scale_x)
         x_used = np.where(self._reliable, self._m, 0.0) if self._reliable is not None else self._m
-        self._reach = round(cfg.match_guard_deg / bin_deg) + max(1, round(cfg.match_window_deg / bin_deg)) // 2
-        self._D = D = step_filter(x_used, math.radians(bin_deg), round(cfg.match_guard_deg / bin_deg),
-                                  max(1, round(cfg.match_window_deg / bin_deg)))
-        Dn = step_filter(x_used, math.radians(bin_deg), *_LOCALIZE)
+        guard, window = round(cfg.match_guard_deg / bin_deg), max(1, round(cfg.match_window_deg / bin_deg))
+        self._reach = guard + window // 2
+        bin_rad = math.radians(bin_deg)
+        self._D = D = step_filter(x_used, bin_rad, guard, window)
+        Dn = step_filter(x_used, bin_rad, *_LOCALIZE)
         if settling:
             return np.zeros_like(D)  # the filter is still settling: neither learn from it nor decide on it
         inflation = max(1.0, float(inst_x / np.exp(self._null_x.log_global)) / _INFLATION_SLACK)  # all bins rose
-        scale_d, _ = self._null_d.update(D, dt)
-        self._zn = Dn / self._null_n.update(Dn, dt)[0]
-        return D / (scale_d * inflation)
+        T = D / self._model_spread(bin_rad, guard, window)
+        scale_t, _ = self._null_d.update(T, dt)
+        Tn = Dn / self._model_spread(bin_rad, *_LOCALIZE)
+        self._zn = Tn / self._null_n.update(Tn, dt)[0]
+        return T / (scale_t * inflation)
+
+    def _model_spread(self, bin_rad: float, guard: int, window: int) -> np.ndarray:
+        """Per bin, the spread `step_filter` would have from the Kalman variances alone, bins independent:
+        ``sqrt(sum_j S_ij^2 P_j)`` over the bins in use (module doc, step 4)."""
+        n = len(self._m)
+        used = np.ones(n, bool) if self._reliable is None else self._reliable
+        key = (n, bin_rad, guard, window, used.tobytes())
+        S2 = self._S2.get(key)
+        if S2 is None:  # S depends on the bins in use only: made again when that set changes
+            if len(self._S2) >= 8:
+                self._S2.clear()
+            S = np.stack([step_filter(e, bin_rad, guard, window) for e in np.eye(n)], axis=1) * used
+            S2 = self._S2[key] = S * S
+        return np.sqrt(np.maximum(S2 @ self._P, 1e-300))
 
     def _decide(self, p: BearingProfile, t: float, z: np.ndarray) -> Detection:
         cfg = self.cfg
