@@ -18,13 +18,17 @@ stabilizer:
     # sample through square texels of this size fixed on the floor, warped from each frame (bilinear), instead
     # of binning image pixels by their centres (vehicle_nlos/ground_raster.py): on a moving camera the pixel grid
     # slides over the floor texture and the cells' means jump with it (moving_empty: residual per 2-deg psi
-    # group 0.48 -> 0.20 grey at 1 cm texels; parked_empty 0.087 -> 0.081). bench/detection: in time 3/15 at
-    # 0.005 and at 0.01 (2/15 binning pixels), median lead +0.27 / +0.12 s (-0.10), negatives 10/10;
-    # bench/detection_starts: 12/60 / 10/60 in time (4/60) but 39/40 / 38/40 negative runs clean (40/40:
-    # moving_standing from 0.3 s, moving_walking_away from 0.2 and 0.3 s went to APPROACHING), so it stays off.
-    # Cost (the texels of a new homography are placed in the tracker process, ~1 ms at 0.01, ~3 ms for the
-    # 280k texels at 0.005): a 640x360 moving replay runs at ~0.8x the frame rate of binning pixels at 0.01,
-    # ~0.7x at 0.005
+    # group 0.48 -> 0.20 grey at 1 cm texels; parked_empty 0.087 -> 0.081). At 0.01, with the detector's
+    # model-relative null scale (detect.py, step 4), against binning pixels: bench/detection 3/15 in time (2/15),
+    # negatives 10/10 (10/10), bearing error 6.6 / 123 deg (2.8 / 9.7; the 123 an alert 1.7 s after emergence);
+    # --reseed 1000/2000/3000 1, 1, 3 of 15 in time (1, 0, 1), 30/30 negatives (29/30); detection_starts 12/60
+    # in time (4/60), 40/40 negatives (40/40). It stays off for now: a texel is counted as at least one pixel,
+    # so a far, coarse view is over-counted (10961 counts for 1290 pixels in test_stabilize's small camera), and
+    # a fixed 1 cm texel is coarser than the pixels of a 1280x720 camera near the corner (0.6-1.5 cm): both
+    # want the texel sized from the footprint first. Cost (the texels of a new homography are placed in the
+    # tracker process, ~1 ms at 0.01, ~3 ms for the 280k texels at 0.005): a 640x360 moving replay runs at
+    # ~0.8x the frame rate of binning pixels at 0.01, ~0.7x at 0.005; at 960x540 it runs faster than binning
+    # pixels (135 / 106 / 142 against 113 / 97 / 116 frames/s: the texels do not grow with the image)
     sample_raster_m: 0.0    # 0: bin pixels
     # track, and make the ground maps (pixels or texels) of each new homography, in a child process
     # (vehicle_nlos/stabilize_process.py): launch/replay.launch.yaml sets it, so the deterministic
