@@ -17,13 +17,13 @@ with bench/throughput.py's drives (~25 s a drive the first time, two at a time).
 =================  =======  =========  ==========================
 drives             in time  negatives  bearing error median / max
 =================  =======  =========  ==========================
-committed          2/15     10/10      4.4 / 7.9 deg
-``--reseed 1000``  1/15     10/10      3.8 / 12.6 deg
-``--reseed 2000``  0/15     10/10      5.4 / 10.3 deg
-``--reseed 3000``  1/15     9/10       4.2 / 122 deg
+committed          2/15     10/10      2.8 / 9.7 deg
+``--reseed 1000``  1/15     10/10      3.6 / 12.0 deg
+``--reseed 2000``  0/15     10/10      5.0 / 10.1 deg
+``--reseed 3000``  1/15     9/10       2.8 / 116 deg
 =================  =======  =========  ==========================
 
-(At 3000: moving_vibration_empty's APPROACHING at 6.60 s, a weak noise track at 45-48 deg whose
+(At 3000: moving_vibration_empty's APPROACHING at 6.63 s, a weak noise track at 45-48 deg whose
 rate just passed the 2-sigma test; bearing errors over 90 deg are first alerts after emergence. In
 time: parked_two_people at 1000, parked_approach_right at 3000, with 0.63 and 0.70 s of lead.)
 
