@@ -417,7 +417,7 @@ class Detector:
         self._reliable: np.ndarray | None = None  # bins used by the matched filter
         self._maxima: deque[float] = deque(maxlen=_MAXIMA)  # recent per-frame max |z|, for z_enter
         self._bearings: np.ndarray | None = None
-        self._S2: dict[tuple, np.ndarray] = {}  # `_model_spread`'s squared filter matrices, by what they were made for
+        self._S2: dict[tuple, np.ndarray] = {}  # `_model_spread`'s squared filter matrices, by filter
         self._reset_filter(startup=True)
 
     # -- state ---------------------------------------------------------------------------
@@ -539,15 +539,13 @@ class Detector:
         """Per bin, the spread `step_filter` would have from the Kalman variances alone, bins independent:
         ``sqrt(sum_j S_ij^2 P_j)`` over the bins in use (module doc, step 4)."""
         n = len(self._m)
-        used = np.ones(n, bool) if self._reliable is None else self._reliable
-        key = (n, bin_rad, guard, window, used.tobytes())
+        key = (n, bin_rad, guard, window)
         S2 = self._S2.get(key)
-        if S2 is None:  # S depends on the bins in use only: made again when that set changes
-            if len(self._S2) >= 8:
-                self._S2.clear()
-            S = np.stack([step_filter(e, bin_rad, guard, window) for e in np.eye(n)], axis=1) * used
+        if S2 is None:  # the filter's matrix, column j its response to bin j (a bin left out: column 0)
+            S = np.stack([step_filter(e, bin_rad, guard, window) for e in np.eye(n)], axis=1)
             S2 = self._S2[key] = S * S
-        return np.sqrt(np.maximum(S2 @ self._P, 1e-300))
+        P = self._P if self._reliable is None else np.where(self._reliable, self._P, 0.0)
+        return np.sqrt(np.maximum(S2 @ P, 1e-300))
 
     def _decide(self, p: BearingProfile, t: float, z: np.ndarray) -> Detection:
         cfg = self.cfg
