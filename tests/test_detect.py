@@ -174,6 +174,19 @@ def test_the_null_scale_follows_a_change_of_the_pixel_count_at_once(factor):
         assert all(d.level in (L, U) for d in dets[change:change + 60])
 
 
+
+def test_a_bin_whose_filter_reaches_only_left_out_bins_gets_a_floor_not_a_zero_spread():
+    """The narrow localising filter at the last bins spans only bins left out of the matched filter (noisy
+    ones, zeroed): its model spread is rounding (3e-17 against 0.02), and D there is rounding too, so
+    their ratio could be any z (parked_approach_right once localised a target at 83 instead of 54 deg)."""
+    from vehicle_nlos.detect import _LOCALIZE
+
+    det = Detector()
+    det._m, det._P = np.zeros(45), np.full(45, 0.04)
+    det._reliable = np.arange(45) < 36
+    spread = det._model_spread(BIN, *_LOCALIZE)
+    assert spread[:36].min() > 1e-3 and spread.min() >= 1e-6 * spread.max()
+
 def approach_episodes(dets) -> int:
     levels = [d.level for d in dets]
     return sum(a == A_ and b != A_ for a, b in zip(levels[1:], levels[:-1]))

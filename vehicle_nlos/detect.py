@@ -545,7 +545,10 @@ class Detector:
             S = np.stack([step_filter(e, bin_rad, guard, window) for e in np.eye(n)], axis=1)
             S2 = self._S2[key] = S * S
         P = self._P if self._reliable is None else np.where(self._reliable, self._P, 0.0)
-        return np.sqrt(np.maximum(S2 @ P, 1e-300))
+        spread = np.sqrt(S2 @ P)
+        # a bin whose filter spans only bins left out has D = 0 up to the rounding of C's prefix sums:
+        # a floor keeps that rounding from becoming a z of 1e100
+        return np.maximum(spread, 1e-6 * float(spread.max(initial=0.0)) + 1e-300)
 
     def _decide(self, p: BearingProfile, t: float, z: np.ndarray) -> Detection:
         cfg = self.cfg
