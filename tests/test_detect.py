@@ -181,10 +181,7 @@ def test_a_bin_whose_filter_reaches_only_left_out_bins_gets_a_floor_not_a_zero_s
     their ratio could be any z (parked_approach_right once localised a target at 83 instead of 54 deg)."""
     from vehicle_nlos.detect import _LOCALIZE
 
-    det = Detector()
-    det._m, det._P = np.zeros(45), np.full(45, 0.04)
-    det._reliable = np.arange(45) < 36
-    spread = det._model_spread(BIN, *_LOCALIZE)
+    spread = Detector()._model_spread(np.where(np.arange(45) < 36, 0.04, 0.0), BIN, *_LOCALIZE)
     assert spread[:36].min() > 1e-3 and spread.min() >= 1e-6 * spread.max()
 
 def approach_episodes(dets) -> int:

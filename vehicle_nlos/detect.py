@@ -529,22 +529,22 @@ class Detector:
         if settling:
             return np.zeros_like(D)  # the filter is still settling: neither learn from it nor decide on it
         inflation = max(1.0, float(inst_x / np.exp(self._null_x.log_global)) / _INFLATION_SLACK)  # all bins rose
-        T = D / self._model_spread(bin_rad, guard, window)
+        P_used = np.where(self._reliable, self._P, 0.0)  # settled: the bins in use are known
+        T = D / self._model_spread(P_used, bin_rad, guard, window)
         scale_t, _ = self._null_d.update(T, dt)
-        Tn = Dn / self._model_spread(bin_rad, *_LOCALIZE)
+        Tn = Dn / self._model_spread(P_used, bin_rad, *_LOCALIZE)
         self._zn = Tn / self._null_n.update(Tn, dt)[0]
         return T / (scale_t * inflation)
 
-    def _model_spread(self, bin_rad: float, guard: int, window: int) -> np.ndarray:
-        """Per bin, the spread `step_filter` would have from the Kalman variances alone, bins independent:
-        ``sqrt(sum_j S_ij^2 P_j)`` over the bins in use (module doc, step 4)."""
-        n = len(self._m)
+    def _model_spread(self, P: np.ndarray, bin_rad: float, guard: int, window: int) -> np.ndarray:
+        """Per bin, the spread `step_filter` would have from the Kalman variances ``P`` alone (0 for a bin
+        left out), bins independent: ``sqrt(sum_j S_ij^2 P_j)`` (module doc, step 4)."""
+        n = len(P)
         key = (n, bin_rad, guard, window)
         S2 = self._S2.get(key)
         if S2 is None:  # the filter's matrix, column j its response to bin j (a bin left out: column 0)
             S = np.stack([step_filter(e, bin_rad, guard, window) for e in np.eye(n)], axis=1)
             S2 = self._S2[key] = S * S
-        P = self._P if self._reliable is None else np.where(self._reliable, self._P, 0.0)
         spread = np.sqrt(S2 @ P)
         # a bin whose filter spans only bins left out has D = 0 up to the rounding of C's prefix sums:
         # a floor keeps that rounding from becoming a z of 1e100
