@@ -2,8 +2,8 @@
 
 Subscribes ``camera/image_raw`` (`Image`, mono8 or bgr8), publishes ``ground/patch``
 (`GroundPatch`) for every frame. The tracking is `vehicle_nlos.stabilize.Stabilizer`
-(pure), the resampling of the observation region `vehicle_nlos.geometry.GroundSampler` (or, with
-``sample_raster_m``, `vehicle_nlos.ground_raster.GroundRaster`);
+(pure), the resampling of the observation region `vehicle_nlos.ground_raster.GroundRaster`
+(texels of ``sample_raster_m``) or, with ``sample_raster_m`` 0, `vehicle_nlos.geometry.GroundSampler`;
 this shell maps parameters and messages. The first frame's homography is the
 ``image_to_ground`` parameter (9 floats) or, when that is empty, the ``drive``'s
 ``corner.image_to_ground``. An invalid image, a lost track or a region the camera
@@ -116,12 +116,13 @@ class Stabilizer(Node):
                                  type=list),
         "rho_min": Param(_R.rho_min, "observation region: inner radius (m) around the corner", min=0.0),
         "rho_max": Param(_R.rho_max, "observation region: outer radius (m)", min=0.01),
-        "sample_max_width": Param(0, "sample the ground in 2x2 pixel blocks (4x4, ...) while the image is wider "
-                                     "than this (px; 0: pixel by pixel): a moving camera's maps cost a quarter, "
-                                     "for some sensitivity (geometry.py, 'Pixel blocks')", min=0, max=100000),
-        "sample_raster_m": Param(0.0, "sample the ground through texels of this size fixed on the floor (m; 0: "
-                                      "bin image pixels by their centres): a moving camera's floor texture stays "
-                                      "in its cells (ground_raster.py)", min=0.0, max=0.1),
+        "sample_max_width": Param(0, "binning pixels, sample the ground in 2x2 pixel blocks (4x4, ...) while the "
+                                     "image is wider than this (px; 0: pixel by pixel): a moving camera's maps cost "
+                                     "a quarter, for some sensitivity (geometry.py, 'Pixel blocks')", min=0,
+                                     max=100000),
+        "sample_raster_m": Param(0.01, "sample the ground through texels of this size fixed on the floor (m; 0: "
+                                       "bin image pixels by their centres): a moving camera's floor texture stays "
+                                       "in its cells (ground_raster.py)", min=0.0, max=0.1),
         "tracker_process": Param(False, "track (and make each new homography's ground maps) in a child "
                                         "process; on the deterministic executor (replay) it works on the next "
                                         "frame while this one goes through the graph"),

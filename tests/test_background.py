@@ -289,3 +289,22 @@ def test_stabilizer_patches_carry_their_region():
     sampler = geometry.GroundSampler(geometry.Region(0.4, 2.0), (360, 640), H)
     patch = sampler.patch(np.full((360, 640), 90, np.uint8), H, stamp=0.0, seq=0)
     assert patch.rho_range == (0.4, 2.0)
+
+
+def test_the_image_pixels_are_reported_in_the_warm_cells_share_not_the_weights():
+    """Counts are weights (a ground raster counts a sub-pixel cell as 1): the residual's n_pixels is the
+    patch's image pixels in the warmed cells' share of the weight; without n_pixels, the weights' sum."""
+    values = np.full((10, 20), 80.0, np.float32)
+    weights = np.full(values.shape, 3, np.int32)
+    late = np.zeros(values.shape, bool)
+    late[:, 15:] = True  # a quarter of the cells come into view later and are still warming
+    bg = GroundBackground()
+    for k in range(bg.warmup_frames + 2):
+        mask = ~late if k < 10 else np.ones(values.shape, bool)
+        r = bg.update(values, mask, weights, k / 30, n_pixels=150 if k < 10 else 200)
+    assert r.valid and r.mask.sum() == 150 and r.counts.sum() == 450
+    assert r.n_pixels == 150  # 200 pixels, three quarters of the weight warm
+    plain = GroundBackground()
+    for k in range(plain.warmup_frames + 2):
+        r = plain.update(values, np.ones(values.shape, bool), weights, k / 30)
+    assert r.n_pixels == 600

@@ -206,6 +206,11 @@ def test_too_little_to_see_is_invalid_not_clear():
     one_bin[:, 200] = 50  # plenty of pixels, but all at one psi: no derivative to take
     p = inf.update(*synthetic_residual(rng, one_bin, TARGETS["broad"]), one_bin)
     assert not p.valid and "psi" in p.reason
+    # counts are weights (a ground raster's sub-pixel cells count 1 each): the image pixels decide
+    p = inf.update(*synthetic_residual(rng, full, TARGETS["broad"]), full, n_pixels=1500)
+    assert not p.valid and "1500 pixels" in p.reason and p.n_pixels == 1500
+    p = inf.update(*synthetic_residual(rng, full, TARGETS["broad"]), full, n_pixels=2500)
+    assert p.valid and p.n_pixels == 2500
     fresh = cc.CornerInference(n_bearings=N)
     p = fresh.update(*synthetic_residual(rng, counts, TARGETS["broad"]), counts)
     assert not p.valid and "pixels" in p.reason
@@ -251,7 +256,7 @@ def test_node_shells_chain_patch_to_profile_and_pass_invalid_on():
     warm = GroundBackground().warmup_frames + cc.CornerInference().warmup_frames
     assert valid == [False] * warm + [True] * (63 - warm) + [False] + [True] * 6
     assert not residuals[63].valid and np.all(np.isnan(profiles[63].x))
-    assert residuals[-1].counts is not None and residuals[-1].n_pixels == int(counts.sum())
+    assert residuals[-1].counts is not None and residuals[-1].n_pixels == int(counts.sum()) == profiles[-1].n_pixels
     # the target appeared at frame 60 against a background that had not seen it: the profile finds it
     p = profiles[-1]
     assert abs(p.bearings_deg[np.argmax(p.x / p.std)] - 37.0) <= 4.0

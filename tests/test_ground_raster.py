@@ -11,7 +11,7 @@ import pytest
 from vehicle_nlos import drive as drive_format
 from vehicle_nlos import geometry as g
 from vehicle_nlos.errors import GeometryError
-from vehicle_nlos.ground_raster import GroundRaster
+from vehicle_nlos.ground_raster import TEXEL_MAX_PIXELS, GroundRaster
 
 ROOT = Path(__file__).resolve().parents[1]
 H0 = drive_format.load(ROOT / "sim_data" / "parked_approach" / "drive.yaml").image_to_ground
@@ -35,6 +35,23 @@ def test_a_uniform_floor_gives_its_grey_and_about_the_pixels_of_the_pixel_sample
     counts = raster.counts(H0)
     assert ((counts > 0) == mask).all() and counts.sum() >= n
     assert n == pytest.approx(pixels.counts(H0).sum(), rel=0.05)  # n_pixels: image pixels, not texels
+
+
+def test_a_cell_weighs_the_pixels_its_texels_sample_a_bilinear_sample_at_most_per_texel_and_at_least_one():
+    """Texels coarser than the pixels (5 cm against this view's 0.9-2.5 cm) each sample one interpolated
+    point, worth 2.25 pixels: a cell weighs that per texel, and n_pixels still counts the region's pixels.
+    Texels finer than the pixels share them: a cell weighs the pixels they cover, but never below 1."""
+    pixels = g.GroundSampler(REGION, SHAPE, H0).counts(H0)
+    coarse = GroundRaster(REGION, SHAPE, H0, texel_m=0.05)
+    maps = coarse.compute_maps(H0)
+    texels = np.bincount(maps.cell, minlength=maps.counts.size).reshape(maps.counts.shape)
+    assert np.array_equal(maps.counts, np.where(texels > 0, np.maximum(np.rint(TEXEL_MAX_PIXELS * texels), 1), 0))
+    assert maps.counts.sum() < pixels.sum() / 2
+    assert maps.n_pixels == pytest.approx(pixels.sum(), rel=0.05)
+    fine = GroundRaster(REGION, SHAPE, H0, texel_m=0.002).compute_maps(H0)
+    seen = np.count_nonzero(fine.counts)
+    assert fine.counts[fine.counts > 0].min() == 1 and fine.n_pixels == pytest.approx(pixels.sum(), rel=0.05)
+    assert fine.n_pixels - seen / 2 <= fine.counts.sum() <= fine.n_pixels + seen  # each cell's cover, rounded, >= 1
 
 
 def test_cells_take_the_floor_under_them():

@@ -463,6 +463,8 @@ def test_parameter_file_equals_the_defaults():
     cfg = StabConfig.from_params(doc)
     assert cfg == StabConfig()
     assert (doc["rho_min"], doc["rho_max"]) == (Region().rho_min, Region().rho_max)
+    for key in ("sample_max_width", "sample_raster_m", "tracker_process"):  # the node's own
+        assert doc[key] == Node.PARAMS[key].default, key
 
 
 # ------------------------------------------------------------------ the node
@@ -484,15 +486,15 @@ def test_node_publishes_ground_patches_and_flags_bad_frames(moving):
     assert [p.seq for p in seen] == list(range(12))
     assert [p.valid for p in seen] == [k != 6 for k in range(12)]
     good, bad = seen[11], seen[6]
-    assert good.n_pixels > 1000 and good.mask.any() and good.counts.sum() == good.n_pixels
+    assert good.n_pixels > 1000 and good.mask.any() and np.array_equal(good.counts > 0, good.mask)
     assert good.quality.state == msgs.StabState.TRACKING and errors(good.H, Ht[11])[0] < 0.6
     assert bad.quality.state == msgs.StabState.LOST and not bad.mask.any() and bad.values.shape == good.values.shape
 
 
 def test_node_samples_a_wide_camera_in_pixel_blocks(moving):
-    """960x540 frames (wider than ``sample_max_width``) are sampled in 2x2 blocks on a grid half as
-    fine in rho, with the same pixels and the same mean grey; ``sample_max_width: 0`` samples
-    pixel by pixel."""
+    """Binning pixels (``sample_raster_m: 0``), 960x540 frames (wider than ``sample_max_width``) are
+    sampled in 2x2 blocks on a grid half as fine in rho, with the same pixels and the same mean grey;
+    ``sample_max_width: 0`` samples pixel by pixel."""
     from vehicle_nlos.nodes.stabilizer import Stabilizer as Node
     from vehicle_nlos.runtime import DeterministicExecutor
 
@@ -503,7 +505,8 @@ def test_node_samples_a_wide_camera_in_pixel_blocks(moving):
     patches = {}
     for width in (640, 0):
         ex = DeterministicExecutor()
-        node = Node("stabilizer", params={"image_to_ground": (Ht[0] @ U).ravel().tolist(), "sample_max_width": width})
+        node = Node("stabilizer", params={"image_to_ground": (Ht[0] @ U).ravel().tolist(), "sample_max_width": width,
+                                          "sample_raster_m": 0.0})
         ex.add_node(node)
         seen: list[msgs.GroundPatch] = []
         ex.subscribe("/ground/patch", seen.append)

@@ -201,8 +201,8 @@ class TextureMotion:
 class BackgroundResult:
     values: np.ndarray  # float32 residual, 0 outside mask
     mask: np.ndarray  # bool: observed this frame and warmed up
-    counts: np.ndarray  # int32 pixels per cell, 0 outside mask
-    n_pixels: int  # pixels in mask cells
+    counts: np.ndarray  # int32 weight of each cell (the patch's counts), 0 outside mask
+    n_pixels: int  # image pixels in mask cells
     gain: float  # frame / background global gain
     valid: bool
     reset: bool
@@ -214,8 +214,11 @@ class BackgroundResult:
 class GroundBackground:
     """Exponential-average background over a fixed ground grid (see module doc).
 
-    ``update(values, mask, counts, stamp)`` takes one ground patch and returns
-    its `BackgroundResult`; ``counts`` None means one pixel per masked cell.
+    ``update(values, mask, counts, stamp, n_pixels)`` takes one ground patch and
+    returns its `BackgroundResult`; ``counts`` None means one pixel per masked
+    cell. ``n_pixels`` is the patch's image pixels, reported in the warmed
+    cells' share (the counts are weights: `msgs.GroundPatch`); None: the
+    counts' sum.
     """
 
     time_constant_s: float = 2.0
@@ -248,7 +251,8 @@ class GroundBackground:
         self._k = obs.astype(np.float32)
         self._gain = 1.0
 
-    def update(self, values: np.ndarray, mask: np.ndarray, counts: np.ndarray | None, stamp: float) -> BackgroundResult:
+    def update(self, values: np.ndarray, mask: np.ndarray, counts: np.ndarray | None, stamp: float,
+               n_pixels: int | None = None) -> BackgroundResult:
         y = np.asarray(values, dtype=np.float32)
         n = mask.astype(np.int32) if counts is None else np.multiply(counts, mask, dtype=np.int32)
         obs = n > 0
@@ -281,9 +285,9 @@ class GroundBackground:
         bg += step * (y - bg)
         k += obs
         np.minimum(k, 1e6, out=k)
-        n_warm = int(counts_out.sum())
-        n_obs = int(n.sum())
-        ok = n_obs > 0 and n_warm >= self.min_warm_fraction * n_obs
+        w_warm, w_obs = int(counts_out.sum()), int(n.sum())
+        ok = w_obs > 0 and w_warm >= self.min_warm_fraction * w_obs
+        n_warm = w_warm if n_pixels is None or w_obs == 0 else round(n_pixels * w_warm / w_obs)
         return BackgroundResult(values=resid, mask=warm, counts=counts_out, n_pixels=n_warm, gain=gain,
                                 valid=ok, reset=False, reason="" if ok else "warming up", motion_rms=motion_rms)
 

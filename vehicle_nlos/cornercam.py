@@ -374,12 +374,14 @@ class CornerInference:
         return self._K, self._std, self._post_std
 
     def update(self, values: np.ndarray, mask: np.ndarray, counts: np.ndarray | None = None,
-               dt: float = 1 / 30) -> Profile:
-        """The profile of one residual frame; invalid (with a reason) if too little was seen."""
+               dt: float = 1 / 30, n_pixels: int | None = None) -> Profile:
+        """The profile of one residual frame; invalid (with a reason) if too little was seen.
+        ``n_pixels``: the residual's image pixels (None: the counts' sum), for ``min_pixels``."""
         self._rows(values.shape[1])
         w = mask.astype(np.float32) if counts is None else np.multiply(counts, mask, dtype=np.float32)
         c = w.sum(axis=0, dtype=np.float64)  # pixels per psi bin
-        n_pixels = int(c.sum())
+        if n_pixels is None:
+            n_pixels = int(c.sum())
         s = np.einsum("ij,ij->j", w, values).astype(np.float64)  # per-bin sums of pixel residuals
         self._update_noise(values, w, c, s, dt)
         self._update_bin_noise(c, s, dt)

@@ -21,11 +21,15 @@ Measured on the committed drives, the temporal std of the background residual
 - parked_empty: 0.087 and 0.081.
 
 (tests/test_ground_raster.py shows the mechanism on a synthetic floor: a cell's
-spread 1.40 grey binning pixels, 0.15 through texels.) End to end (the
-stabiliser's ``sample_raster_m``, off by default: see
-launch/params/stabilizer.yaml for why), bench/detection flagged 3/15 in time
-against 2/15, at a median lead of +0.27 s (5 mm texels) and +0.12 s (1 cm)
-against -0.10 s; the moving drives stayed below the noise.
+spread 1.40 grey binning pixels, 0.15 through texels.) It is the stabiliser's
+default (``sample_raster_m`` 0.01; 0 bins pixels). End to end, against binning
+pixels, it flags more approaches in time on every sample of drives (committed
+3/15 against 2/15; 12/60 start runs against 4/60; 5/45 drives rendered with new
+seeds against 2/45) and about as many negatives clean (79/80 against 79/80),
+at a worse bearing error at the first alert (median 6.6 deg against 2.8):
+launch/params/stabilizer.yaml has the figures. Part of it is on parked drives,
+where nothing slides: near the corner the cells are smaller than a pixel and
+binning leaves most of them empty, while every texel gives its cell a value.
 
 Not done: a Gaussian low-pass of the texels on the floor (so that a floor
 point's value would not change as the camera's footprint there shrinks, which
@@ -33,18 +37,29 @@ the simulator's mip-mapped floor does): at 4 cm sigma it cut moving_empty's
 residual a quarter, but lost an in-time detection and gave a false alarm on
 a negative drive (1 cm texels, bench/detection).
 
-Counts. Texels are not independent samples (one pixel feeds several).
-``n_pixels`` is the image pixels the texels in view cover: the sum over them of
-``texel_m^2`` over the pixel's ground footprint there (``|det H| / w^3``). A
-cell's count, the weight the inference gives it, is that sum over the cell's
-texels, rounded, but at least 1 for a cell with a texel in view: a texel is a
-sample of the floor however small its cell. (So ``counts.sum()`` exceeds
-``n_pixels``: 74k against 34k on parked_approach, where most of the 0.25-deg
-cells by the corner are a fraction of a pixel.) Rounding those down instead
-(as a running total, so the counts added up to the pixels) masked them and
-lost the in-time detections on the committed drives, 3/15 -> 0/15. Texels
-outside the frame or behind the camera (the module doc of `geometry`: the sign
-of ``w``) are left out, so a cell's value is the mean of the texels seen.
+Counts. A cell's count is its weight, the inverse noise variance of its value
+in pixels (`msgs.GroundPatch`), not a number of pixels. Texels are not
+independent samples: finer than the pixels, several share one; coarser, each is
+one bilinear sample, whose noise variance is (2/3)^2 of a pixel's on average
+over where it falls (``TEXEL_MAX_PIXELS`` = 2.25). So a texel is worth the
+pixels it covers, ``texel_m^2`` over the pixel's ground footprint there
+(``|det H| / w^3``), at most 2.25, and a cell's count is that sum over its
+texels, rounded, but at least 1 for a cell with a texel in view: however small
+the cell, its value carries at least one pixel's noise. Neighbouring sub-pixel
+cells that share a pixel are then counted as independent; the inference's
+noise per group of psi bins (`cornercam`, measured on the data) absorbs that.
+``n_pixels`` stays the image pixels the texels in view cover (uncapped), which
+the background and the inference report and test against ``min_pixels``, so a
+far, coarse view is not made available by its many sub-pixel cells (a moving
+drive's first frame: 2.6k pixels in 18k cells). Two other weights, measured
+(bench/detection_starts, 1 cm texels): each texel's share of its pixels (the
+counts then add up to the pixels, fractional) 1/60 runs in time against 12/60
+for this rule; a cap at 1 pixel per texel instead of 2.25 flagged
+moving_walking_away APPROACHING as the car neared the corner (bench/detection),
+which 2.25 does in one start run of four (the cap's only effect on the
+committed drives: their texels are about as fine as the pixels). Texels outside the frame or behind the camera (the module doc of
+`geometry`: the sign of ``w``) are left out, so a cell's value is the mean of
+the texels seen.
 
 Cost: for a new ``H`` (`compute_maps`, which the stabiliser's tracker process
 runs, as it runs `GroundSampler.compute_maps`) the texels' pixel positions,
@@ -65,6 +80,9 @@ from vehicle_nlos.geometry import GroundSampler, as_homography, front_sign
 
 _ROW = 256  # texels per row of the remap maps (cv2.remap takes at most 32767 columns)
 TEXEL_RANGE_M = (0.002, 0.1)  # finer: millions of texels over a 3 m region, for no pixel footprint that small
+# a bilinear sample's noise variance is (2/3)^2 of a pixel's, averaged over where it falls between four pixels:
+# a texel coarser than the pixels is worth 2.25 pixels however many it spans (module doc: Counts)
+TEXEL_MAX_PIXELS = 2.25
 
 
 @dataclass(slots=True)
@@ -79,7 +97,7 @@ class TexelMaps:
     n: int  # texels in view
     cell: np.ndarray  # (n,) intp cell of each texel in view
     inv_texels: np.ndarray  # flat float64 1 / texels per cell (0 where none)
-    counts: np.ndarray  # (n_rho, n_psi) int32 weights: image pixels per cell, at least 1 where a texel is seen
+    counts: np.ndarray  # (n_rho, n_psi) int32 weights in pixels, at least 1 where a texel is seen (module doc)
     n_pixels: int  # image pixels the texels in view cover
 
     def to_parts(self) -> tuple[dict[str, np.ndarray], dict[str, object]]:
@@ -137,7 +155,7 @@ class GroundRaster(GroundSampler):
             self._texels = maps
 
     def counts(self, H: np.ndarray) -> np.ndarray:
-        """Image pixels per cell, ``(n_rho, n_psi)`` int32, for homography ``H`` (module doc: Counts)."""
+        """Weight of each cell in pixels, ``(n_rho, n_psi)`` int32, for homography ``H`` (module doc: Counts)."""
         return self._texels_for(H).counts
 
     def sample(self, image: np.ndarray, H: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
@@ -190,7 +208,8 @@ class GroundRaster(GroundSampler):
         covered = (self.texel_m ** 2 / abs(np.linalg.det(H))) / (r * r * r)
         texels = np.bincount(cell, minlength=n_cells)
         pixels = np.bincount(cell, weights=covered, minlength=n_cells)
-        counts = np.where(texels > 0, np.maximum(np.rint(pixels), 1), 0).astype(np.int32).reshape(self.grid.shape)
+        sampled = np.bincount(cell, weights=np.minimum(covered, TEXEL_MAX_PIXELS), minlength=n_cells)
+        counts = np.where(texels > 0, np.maximum(np.rint(sampled), 1), 0).astype(np.int32).reshape(self.grid.shape)
         pad = (-idx.size) % _ROW
         maps = [np.concatenate([c - np.float32(o), np.zeros(pad, np.float32)]).reshape(-1, _ROW)
                 for c, o in ((u, u0), (v, v0))]

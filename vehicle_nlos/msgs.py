@@ -97,7 +97,10 @@ class GroundPatch(Message):
     H: np.ndarray
     quality: StabQuality = field(default_factory=StabQuality)
     n_pixels: int = 0  # image pixels that fell in the observation region
-    counts: np.ndarray | None = None  # int32 image pixels per cell (weights); None: 1 per mask cell
+    # int32 weight of each cell: the inverse noise variance of its value, in pixels. Binning pixels, the pixels in
+    # it (the counts add up to n_pixels); through texels, the pixels they cover, at least 1 (ground_raster.py).
+    # None: 1 per mask cell
+    counts: np.ndarray | None = None
     rho_range: tuple[float, float] | None = None  # (rho_min, rho_max) of the grid's observation region (m)
     faults: Fault = Fault.NONE  # why an invalid patch is invalid, where the camera said (CORRUPT_FRAME)
 
@@ -109,9 +112,9 @@ class Residual(Message):
     values: np.ndarray
     mask: np.ndarray
     quality: StabQuality = field(default_factory=StabQuality)
-    n_pixels: int = 0
+    n_pixels: int = 0  # image pixels in the mask cells
     reset: bool = False  # the background was re-initialised at this frame
-    counts: np.ndarray | None = None  # int32 image pixels per cell (weights); None: 1 per mask cell
+    counts: np.ndarray | None = None  # int32 weight of each cell, as `GroundPatch.counts`; None: 1 per mask cell
     faults: Fault = Fault.NONE  # why an invalid residual is invalid (STARTUP, BACKGROUND_RESET; the patch's)
 
 

@@ -11,25 +11,23 @@ stabilizer:
     # observation region (geometry.Region): quarter annulus around the corner
     rho_min: 0.3
     rho_max: 3.0
-    # sample the region in 2x2 pixel blocks (4x4 ...) while the image is wider than this (geometry.py,
-    # "Pixel blocks"): the maps a vibrating or moving camera makes each frame cost a quarter (960x540 replay
-    # 58 -> 74 frames/s), but the 960x540 renders' step SNR at the true bearing falls by 10-18%
+    # sample through square texels of this size fixed on the floor, warped from each frame (bilinear), instead of
+    # binning image pixels by their centres (vehicle_nlos/ground_raster.py): on a moving camera the pixel grid slides
+    # over the floor texture and the cells' means jump with it (moving_empty: residual per 2-deg psi group 0.48 ->
+    # 0.20 grey at 1 cm texels; parked_empty 0.087 -> 0.081), and every cell, however small, gets a value. Against
+    # binning pixels (0): bench/detection 3/15 in time (2/15), negatives 10/10 (10/10), bearing error median 6.6 deg
+    # (2.8); --reseed 1000/2000/3000 1, 1, 3 of 15 in time (1, 0, 1) and 30/30 negatives (29/30); detection_starts
+    # 12/60 in time (4/60), 39/40 negatives (40/40). Cost: the texels of a new homography are placed in the tracker
+    # process (~1 ms at 0.01, ~3 ms for the 280k texels at 0.005); a 640x360 moving replay runs at ~0.8x the frame
+    # rate of binning pixels, a 960x540 one faster (the texels do not grow with the image). 1 cm is about the finest
+    # pixel footprint of the 640x360 sim camera on the region (0.9 cm parked; 4-6 cm at a moving drive's start) and
+    # coarser than a 1280x720 one's near the camera (0.6 cm): a texel counts as at most 2.25 pixels (one bilinear
+    # sample), so there some pixels go unused
+    sample_raster_m: 0.01   # 0: bin pixels
+    # binning pixels, sample the region in 2x2 pixel blocks (4x4 ...) while the image is wider than this
+    # (geometry.py, "Pixel blocks"): the maps a vibrating or moving camera makes each frame cost a quarter
+    # (960x540 replay 58 -> 74 frames/s), but the 960x540 renders' step SNR at the true bearing falls by 10-18%
     sample_max_width: 0     # 0: pixel by pixel
-    # sample through square texels of this size fixed on the floor, warped from each frame (bilinear), instead
-    # of binning image pixels by their centres (vehicle_nlos/ground_raster.py): on a moving camera the pixel grid
-    # slides over the floor texture and the cells' means jump with it (moving_empty: residual per 2-deg psi
-    # group 0.48 -> 0.20 grey at 1 cm texels; parked_empty 0.087 -> 0.081). At 0.01, with the detector's
-    # model-relative null scale (detect.py, step 4), against binning pixels: bench/detection 3/15 in time (2/15),
-    # negatives 10/10 (10/10), bearing error 6.6 / 123 deg (2.8 / 9.7; the 123 an alert 1.7 s after emergence);
-    # --reseed 1000/2000/3000 1, 1, 3 of 15 in time (1, 0, 1), 30/30 negatives (29/30); detection_starts 12/60
-    # in time (4/60), 40/40 negatives (40/40). It stays off for now: a texel is counted as at least one pixel,
-    # so a far, coarse view is over-counted (10961 counts for 1290 pixels in test_stabilize's small camera), and
-    # a fixed 1 cm texel is coarser than the pixels of a 1280x720 camera near the corner (0.6-1.5 cm): both
-    # want the texel sized from the footprint first. Cost (the texels of a new homography are placed in the
-    # tracker process, ~1 ms at 0.01, ~3 ms for the 280k texels at 0.005): a 640x360 moving replay runs at
-    # ~0.8x the frame rate of binning pixels at 0.01, ~0.7x at 0.005; at 960x540 it runs faster than binning
-    # pixels (135 / 106 / 142 against 113 / 97 / 116 frames/s: the texels do not grow with the image)
-    sample_raster_m: 0.0    # 0: bin pixels
     # track, and make the ground maps (pixels or texels) of each new homography, in a child process
     # (vehicle_nlos/stabilize_process.py): launch/replay.launch.yaml sets it, so the deterministic
     # executor's lookahead tracks frame k+1 there while frame k goes through the graph (same outputs);
