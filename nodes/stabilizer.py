@@ -3,7 +3,8 @@
 Subscribes ``camera/image_raw`` (`Image`, mono8 or bgr8), publishes ``ground/patch``
 (`GroundPatch`) for every frame. The tracking is `vehicle_nlos.stabilize.Stabilizer`
 (pure), the resampling of the observation region `vehicle_nlos.ground_raster.GroundRaster`
-(texels of ``sample_raster_m``) or, with ``sample_raster_m`` 0, `vehicle_nlos.geometry.GroundSampler`;
+(texels of `ground_raster.texel_for`, at most ``sample_raster_m``) or, with ``sample_raster_m`` 0,
+`vehicle_nlos.geometry.GroundSampler`;
 this shell maps parameters and messages. The first frame's homography is the
 ``image_to_ground`` parameter (9 floats) or, when that is empty, the ``drive``'s
 ``corner.image_to_ground``. An invalid image, a lost track or a region the camera
@@ -25,7 +26,7 @@ from vehicle_nlos import msgs
 from vehicle_nlos.camera import source_for_drive
 from vehicle_nlos.errors import GeometryError, ParameterError
 from vehicle_nlos.geometry import GroundSampler, Region, as_homography, block_for
-from vehicle_nlos.ground_raster import TEXEL_RANGE_M, GroundRaster
+from vehicle_nlos.ground_raster import TEXEL_RANGE_M, GroundRaster, texel_for
 from vehicle_nlos.runtime import Node, Param
 from vehicle_nlos.stabilize import StabConfig, StabResult, Stabilizer as Tracker
 from vehicle_nlos.stabilize_process import TrackerProcess
@@ -120,9 +121,10 @@ class Stabilizer(Node):
                                      "image is wider than this (px; 0: pixel by pixel): a moving camera's maps cost "
                                      "a quarter, for some sensitivity (geometry.py, 'Pixel blocks')", min=0,
                                      max=100000),
-        "sample_raster_m": Param(0.01, "sample the ground through texels of this size fixed on the floor (m; 0: "
-                                       "bin image pixels by their centres): a moving camera's floor texture stays "
-                                       "in its cells (ground_raster.py)", min=0.0, max=0.1),
+        "sample_raster_m": Param(0.007, "sample the ground through texels fixed on the floor, as fine as the "
+                                        "finest pixel footprint on the region and at most this (m; 0: bin image "
+                                        "pixels by their centres): a moving camera's floor texture stays in its "
+                                        "cells (ground_raster.py)", min=0.0, max=0.1),
         "tracker_process": Param(False, "track (and make each new homography's ground maps) in a child "
                                         "process; on the deterministic executor (replay) it works on the next "
                                         "frame while this one goes through the graph"),
@@ -172,7 +174,9 @@ class Stabilizer(Node):
         raster = self.param("sample_raster_m")
         try:
             if raster > 0:
-                self.sampler = GroundRaster(self.region, shape, self.H0, texel_m=raster)
+                texel = texel_for(self.region, shape, self.H0, raster)
+                self.log.info("ground sampled through %.1f mm texels", texel * 1000)
+                self.sampler = GroundRaster(self.region, shape, self.H0, texel_m=texel)
             else:
                 block = block_for(shape[1], self.param("sample_max_width"))
                 self.sampler = GroundSampler(self.region, shape, self.H0, block=block)

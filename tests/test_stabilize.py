@@ -469,12 +469,14 @@ def test_parameter_file_equals_the_defaults():
 
 # ------------------------------------------------------------------ the node
 def test_node_publishes_ground_patches_and_flags_bad_frames(moving):
+    from vehicle_nlos.ground_raster import texel_for
     from vehicle_nlos.nodes.stabilizer import Stabilizer as Node
     from vehicle_nlos.runtime import DeterministicExecutor
 
     frames, Ht = moving
     ex = DeterministicExecutor()
-    ex.add_node(Node("stabilizer", params={"image_to_ground": Ht[0].ravel().tolist(), "rho_max": 2.5}))
+    node = Node("stabilizer", params={"image_to_ground": Ht[0].ravel().tolist(), "rho_max": 2.5})
+    ex.add_node(node)
     seen: list[msgs.GroundPatch] = []
     ex.subscribe("/ground/patch", seen.append)
     ex.start()
@@ -487,6 +489,9 @@ def test_node_publishes_ground_patches_and_flags_bad_frames(moving):
     assert [p.valid for p in seen] == [k != 6 for k in range(12)]
     good, bad = seen[11], seen[6]
     assert good.n_pixels > 1000 and good.mask.any() and np.array_equal(good.counts > 0, good.mask)
+    # by default through texels as fine as the finest pixel footprint on the region, at most 7 mm
+    assert node.sampler.texel_m == texel_for(node.region, frames[0].shape, Ht[0], 0.007) <= 0.007
+    assert node.param("sample_raster_m") == 0.007
     assert good.quality.state == msgs.StabState.TRACKING and errors(good.H, Ht[11])[0] < 0.6
     assert bad.quality.state == msgs.StabState.LOST and not bad.mask.any() and bad.values.shape == good.values.shape
 

@@ -22,14 +22,14 @@ Measured on the committed drives, the temporal std of the background residual
 
 (tests/test_ground_raster.py shows the mechanism on a synthetic floor: a cell's
 spread 1.40 grey binning pixels, 0.15 through texels.) It is the stabiliser's
-default (``sample_raster_m`` 0.01; 0 bins pixels). End to end, against binning
-pixels, it flags more approaches in time on every sample of drives (committed
-3/15 against 2/15; 12/60 start runs against 4/60; 5/45 drives rendered with new
-seeds against 2/45) and about as many negatives clean (79/80 against 79/80),
-at a worse bearing error at the first alert (median 6.6 deg against 2.8):
-launch/params/stabilizer.yaml has the figures. Part of it is on parked drives,
-where nothing slides: near the corner the cells are smaller than a pixel and
-binning leaves most of them empty, while every texel gives its cell a value.
+default (texels from the pixel footprint, at most ``sample_raster_m`` = 7 mm;
+0 bins pixels). End to end, against binning pixels, it flags more approaches in
+time (committed drives 3/15 against 2/15; 12/60 start runs against 4/60; at
+960x540 8/16 against 6/16) with as many negatives clean (Texel size, below),
+at a bearing error at the first alert of 3.8 deg median against 2.8. Part of
+it is on parked drives, where nothing slides: near the corner the cells are
+smaller than a pixel and binning leaves most of them empty, while every texel
+gives its cell a value.
 
 Not done: a Gaussian low-pass of the texels on the floor (so that a floor
 point's value would not change as the camera's footprint there shrinks, which
@@ -56,10 +56,37 @@ drive's first frame: 2.6k pixels in 18k cells). Two other weights, measured
 counts then add up to the pixels, fractional) 1/60 runs in time against 12/60
 for this rule; a cap at 1 pixel per texel instead of 2.25 flagged
 moving_walking_away APPROACHING as the car neared the corner (bench/detection),
-which 2.25 does in one start run of four (the cap's only effect on the
-committed drives: their texels are about as fine as the pixels). Texels outside the frame or behind the camera (the module doc of
+which 2.25 did in one start run of four (the cap's only effect on those
+drives; all at 1 cm texels). Texels outside the frame or behind the camera (the module doc of
 `geometry`: the sign of ``w``) are left out, so a cell's value is the mean of
 the texels seen.
+
+Texel size (`texel_for`, what the stabiliser node uses): the side of the finest
+ground footprint of a region pixel at the first homography, at most the node's
+``sample_raster_m`` (7 mm) and at least 2 mm. Coarser than the pixels, texels
+leave pixels unused (a texel is one bilinear sample); finer, they cost more and
+add nothing a pixel does not have. A moving camera's footprint shrinks as it
+nears the corner, so a texel fixed at its far first view ends up coarser than
+the pixels: the bound of 7 mm is for that. On the sim's cameras: 7 mm parked
+at 640x360 (finest footprint 9 mm) and on every moving drive, 6 mm parked at
+960x540. Measured (bench/detection_starts, 4 start runs a drive; committed
+640x360 drives, and ten of their scenarios rendered at 960x540):
+
+=====================  ==============  ==============  ================
+texel                  640x360 in      640x360         960x540 in time
+                       time / clean    reseeds         / clean
+=====================  ==============  ==============  ================
+binning pixels         4/60, 40/40     2/45, 29/30     6/16, 24/24
+fixed 1 cm             12/60, 39/40    5/45, 30/30     4/16, 22/24
+footprint, at most 1cm 12/60, 39/40    3/45, 30/30     8/16, 22/24
+footprint, at most 7mm 12/60, 40/40    2/45, 29/30     8/16, 24/24
+=====================  ==============  ==============  ================
+
+(Reseeds: `bench/detection.py --reseed 1000/2000/3000`, one run each. The
+false alarms: at 1 cm moving_walking_away in the last 0.2 s of the drive, as
+the car passes the corner, once at 640x360 and twice at 960x540; with 7 mm
+texels parked_cheap_camera_empty_seed3113 at 7.47 s; binning pixels
+moving_vibration_empty_seed3123, a noise track.)
 
 Cost: for a new ``H`` (`compute_maps`, which the stabiliser's tracker process
 runs, as it runs `GroundSampler.compute_maps`) the texels' pixel positions,
@@ -76,13 +103,24 @@ import cv2
 import numpy as np
 
 from vehicle_nlos.errors import GeometryError
-from vehicle_nlos.geometry import GroundSampler, as_homography, front_sign
+from vehicle_nlos.geometry import GroundSampler, Region, as_homography, footprint_area, front_sign
 
 _ROW = 256  # texels per row of the remap maps (cv2.remap takes at most 32767 columns)
 TEXEL_RANGE_M = (0.002, 0.1)  # finer: millions of texels over a 3 m region, for no pixel footprint that small
 # a bilinear sample's noise variance is (2/3)^2 of a pixel's, averaged over where it falls between four pixels:
 # a texel coarser than the pixels is worth 2.25 pixels however many it spans (module doc: Counts)
 TEXEL_MAX_PIXELS = 2.25
+
+
+def texel_for(region: Region, image_shape: tuple[int, ...], H0: np.ndarray, largest_m: float) -> float:
+    """The texel for a camera: the side of the finest ground footprint of a region pixel under ``H0``, at most
+    ``largest_m`` and at least ``TEXEL_RANGE_M[0]`` (module doc: Texel size). GeometryError if the region is
+    not in view."""
+    sampler = GroundSampler(region, image_shape, H0)
+    (v0, _, u0, _), inside, *_ = sampler._region_pixels(sampler.H0)
+    pv, pu = np.nonzero(inside)
+    finest = float(np.sqrt(footprint_area(sampler.H0, (pu + u0).astype(np.float64), (pv + v0).astype(np.float64)).min()))
+    return float(np.clip(finest, TEXEL_RANGE_M[0], largest_m))
 
 
 @dataclass(slots=True)
@@ -194,10 +232,14 @@ class GroundRaster(GroundSampler):
             u = (G[0, 0] * X + G[0, 1] * Y + G[0, 2]) / wt
             v = (G[1, 0] * X + G[1, 1] * Y + G[1, 2]) / wt
         seen = (np.sign(wt) == front_sign(H, self.image_shape)) & (u >= 0) & (u <= w - 1) & (v >= 0) & (v <= h - 1)
-        idx = np.flatnonzero(seen)
-        u, v, wt, cell = u[idx], v[idx], wt[idx], self._cells[idx]
+        if seen.all():  # the whole region in view: no gather (a third of the time for 185k texels)
+            cell = self._cells
+        else:
+            idx = np.flatnonzero(seen)
+            u, v, wt, cell = u[idx], v[idx], wt[idx], self._cells[idx]
+        n = cell.size
         n_cells = self.grid.n_psi * self.grid.n_rho
-        if idx.size:
+        if n:
             u0, v0 = int(np.floor(u.min())), int(np.floor(v.min()))
             u1, v1 = min(w, int(np.ceil(u.max())) + 2), min(h, int(np.ceil(v.max())) + 2)
         else:
@@ -210,10 +252,12 @@ class GroundRaster(GroundSampler):
         pixels = np.bincount(cell, weights=covered, minlength=n_cells)
         sampled = np.bincount(cell, weights=np.minimum(covered, TEXEL_MAX_PIXELS), minlength=n_cells)
         counts = np.where(texels > 0, np.maximum(np.rint(sampled), 1), 0).astype(np.int32).reshape(self.grid.shape)
-        pad = (-idx.size) % _ROW
-        maps = [np.concatenate([c - np.float32(o), np.zeros(pad, np.float32)]).reshape(-1, _ROW)
-                for c, o in ((u, u0), (v, v0))]
+        maps = []
+        for c, o in ((u, u0), (v, v0)):
+            m = np.zeros(-(-n // _ROW) * _ROW, np.float32)
+            np.subtract(c, np.float32(o), out=m[:n])
+            maps.append(m.reshape(-1, _ROW))
         with np.errstate(divide="ignore"):
             inv = np.where(texels > 0, 1.0 / texels, 0.0)
-        return TexelMaps(H=H.copy(), map_u=maps[0], map_v=maps[1], crop=(v0, v1, u0, u1), n=int(idx.size),
+        return TexelMaps(H=H.copy(), map_u=maps[0], map_v=maps[1], crop=(v0, v1, u0, u1), n=int(n),
                        cell=cell, inv_texels=inv, counts=counts, n_pixels=int(round(float(pixels.sum()))))

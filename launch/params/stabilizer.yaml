@@ -11,19 +11,19 @@ stabilizer:
     # observation region (geometry.Region): quarter annulus around the corner
     rho_min: 0.3
     rho_max: 3.0
-    # sample through square texels of this size fixed on the floor, warped from each frame (bilinear), instead of
-    # binning image pixels by their centres (vehicle_nlos/ground_raster.py): on a moving camera the pixel grid slides
-    # over the floor texture and the cells' means jump with it (moving_empty: residual per 2-deg psi group 0.48 ->
-    # 0.20 grey at 1 cm texels; parked_empty 0.087 -> 0.081), and every cell, however small, gets a value. Against
-    # binning pixels (0): bench/detection 3/15 in time (2/15), negatives 10/10 (10/10), bearing error median 6.6 deg
-    # (2.8); --reseed 1000/2000/3000 1, 1, 3 of 15 in time (1, 0, 1) and 30/30 negatives (29/30); detection_starts
-    # 12/60 in time (4/60), 39/40 negatives (40/40). Cost: the texels of a new homography are placed in the tracker
-    # process (~1 ms at 0.01, ~3 ms for the 280k texels at 0.005); a 640x360 moving replay runs at ~0.8x the frame
-    # rate of binning pixels, a 960x540 one faster (the texels do not grow with the image). 1 cm is about the finest
-    # pixel footprint of the 640x360 sim camera on the region (0.9 cm parked; 4-6 cm at a moving drive's start) and
-    # coarser than a 1280x720 one's near the camera (0.6 cm): a texel counts as at most 2.25 pixels (one bilinear
-    # sample), so there some pixels go unused
-    sample_raster_m: 0.01   # 0: bin pixels
+    # sample through square texels fixed on the floor, warped from each frame (bilinear), instead of binning
+    # image pixels by their centres (vehicle_nlos/ground_raster.py): on a moving camera the pixel grid slides over
+    # the floor texture and the cells' means jump with it (moving_empty: residual per 2-deg psi group 0.48 -> 0.20
+    # grey at 1 cm texels), and every cell, however small, gets a value. The texel is the finest pixel footprint
+    # on the region at the first homography (9 mm parked at 640x360, 6 mm at 960x540), at most this: a moving
+    # camera's footprint shrinks as it nears the corner. Against binning pixels (0), bench/detection_starts:
+    # 640x360 12/60 runs in time (4/60), 40/40 negatives clean (40/40); ten scenarios rendered at 960x540 8/16
+    # (6/16), 24/24 (24/24); bench/detection 3/15 (2/15), 10/10 (10/10), bearing error median 3.8 deg (2.8);
+    # --reseed 1000/2000/3000 2/45 (2/45), 29/30 (29/30). At most 1 cm instead: 960x540 22/24 clean
+    # (moving_walking_away, as the car passes the corner). Cost: a new homography's texels are placed in the
+    # tracker process (~2 ms for the 140k texels of 7 mm, 5 ms for 185k at 1280x720, where the replay then runs
+    # at ~0.7x the frame rate of 1 cm texels)
+    sample_raster_m: 0.007  # 0: bin pixels
     # binning pixels, sample the region in 2x2 pixel blocks (4x4 ...) while the image is wider than this
     # (geometry.py, "Pixel blocks"): the maps a vibrating or moving camera makes each frame cost a quarter
     # (960x540 replay 58 -> 74 frames/s), but the 960x540 renders' step SNR at the true bearing falls by 10-18%
