@@ -451,17 +451,20 @@ class GroundSampler:
         r = self.region
         size = self.cell_size
         if size is None:
-            (v0, _, u0, _), inside, *_ = self._region_pixels(self.H0)
-            if not inside.any():
-                raise GeometryError("no image pixel falls in the observation region")
-            pv, pu = np.nonzero(inside)
-            size = float(np.sqrt(np.median(footprint_area(self.H0 @ self._B, (pu + u0).astype(np.float64),
-                                                          (pv + v0).astype(np.float64)))))
+            size = float(np.sqrt(np.median(self.footprint_areas(self.H0))))
         if not (size > 0 and math.isfinite(size)):
             raise GeometryError(f"ground cell size {size!r}: expected a positive number of metres")
         n_rho = max(1, int(round((r.rho_max - r.rho_min) / size)))
         n_psi = self.psi_bins or max(self.min_psi_bins, int(round(HALF_PI * (r.rho_min + r.rho_max) / 2 / size)))
         return PolarGrid(r, int(n_psi), n_rho)
+
+    def footprint_areas(self, H: np.ndarray) -> np.ndarray:
+        """Ground area (m^2) of each region pixel (or block) under ``H``; GeometryError if none is in view."""
+        (v0, _, u0, _), inside, *_ = self._region_pixels(H)
+        if not inside.any():
+            raise GeometryError("no image pixel falls in the observation region")
+        pv, pu = np.nonzero(inside)
+        return footprint_area(H @ self._B, (pu + u0).astype(np.float64), (pv + v0).astype(np.float64))
 
     @property
     def shape(self) -> tuple[int, int]:

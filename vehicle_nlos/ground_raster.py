@@ -103,7 +103,7 @@ import cv2
 import numpy as np
 
 from vehicle_nlos.errors import GeometryError
-from vehicle_nlos.geometry import GroundSampler, Region, as_homography, footprint_area, front_sign
+from vehicle_nlos.geometry import GroundSampler, Region, as_homography, front_sign
 
 _ROW = 256  # texels per row of the remap maps (cv2.remap takes at most 32767 columns)
 TEXEL_RANGE_M = (0.002, 0.1)  # finer: millions of texels over a 3 m region, for no pixel footprint that small
@@ -117,9 +117,7 @@ def texel_for(region: Region, image_shape: tuple[int, ...], H0: np.ndarray, larg
     ``largest_m`` and at least ``TEXEL_RANGE_M[0]`` (module doc: Texel size). GeometryError if the region is
     not in view."""
     sampler = GroundSampler(region, image_shape, H0)
-    (v0, _, u0, _), inside, *_ = sampler._region_pixels(sampler.H0)
-    pv, pu = np.nonzero(inside)
-    finest = float(np.sqrt(footprint_area(sampler.H0, (pu + u0).astype(np.float64), (pv + v0).astype(np.float64)).min()))
+    finest = float(np.sqrt(sampler.footprint_areas(sampler.H0).min()))
     return float(np.clip(finest, TEXEL_RANGE_M[0], largest_m))
 
 
