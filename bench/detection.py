@@ -17,16 +17,15 @@ with bench/throughput.py's drives (~25 s a drive the first time, two at a time).
 =================  =======  =========  ==========================
 drives             in time  negatives  bearing error median / max
 =================  =======  =========  ==========================
-committed          3/15     10/10      6.6 / 123 deg
-``--reseed 1000``  1/15     10/10      6.6 / 15.2 deg
-``--reseed 2000``  1/15     10/10      6.0 / 139 deg
-``--reseed 3000``  3/15     10/10      1.8 / 6.1 deg
+committed          3/15     10/10      3.8 / 123 deg
+``--reseed 1000``  0/15     10/10      2.9 / 15.6 deg
+``--reseed 2000``  1/15     10/10      4.7 / 19.8 deg
+``--reseed 3000``  1/15     9/10       1.7 / 33.8 deg
 =================  =======  =========  ==========================
 
-(Through the stabiliser's default 1 cm ground texels. Bearing errors over 90 deg are first alerts
-after emergence: the committed parked_heavy_compression_approach's 1.7 s after. In time: at 1000
-parked_two_people, at 2000 parked_approach_right, at 3000 parked_approach, parked_approach_bright
-and parked_approach_lossless, with 0.50-0.83 s of lead. Binning pixels instead,
+(Through the stabiliser's default ground texels, ground_raster.py. Bearing errors over 90 deg are
+first alerts after emergence: the committed parked_heavy_compression_approach's 1.7 s after. At
+3000 parked_cheap_camera_empty_seed3113 went to APPROACHING at 7.47 s. Binning pixels instead,
 ``--param stabilizer.sample_raster_m:=0``: committed 2/15, 10/10, 2.8 / 9.7 deg; reseeds 1/15,
 0/15, 1/15 in time and 10/10, 10/10, 9/10 clean -- at 3000 moving_vibration_empty's APPROACHING
 at 6.63 s, a weak noise track at 45-48 deg whose rate just passed the 2-sigma test.)
