@@ -43,11 +43,11 @@ independent samples: finer than the pixels, several share one; coarser, each is
 one bilinear sample, whose noise variance is (2/3)^2 of a pixel's on average
 over where it falls (``TEXEL_MAX_PIXELS`` = 2.25). So a texel is worth the
 pixels it covers, ``texel_m^2`` over the pixel's ground footprint there
-(``|det H| / w^3``), at most 2.25, and a cell's count is that sum over its
-texels, rounded, but at least 1 for a cell with a texel in view: however small
-the cell, its value carries at least one pixel's noise. Neighbouring sub-pixel
-cells that share a pixel are then counted as independent; the inference's
-noise per group of psi bins (`cornercam`, measured on the data) absorbs that.
+(``|det H| / w^3``), at most 2.25, and a cell's count is that sum over its texels,
+rounded, but at least 1 for a cell with a texel in view: however small the
+cell, its value carries at least one pixel's noise. Neighbouring sub-pixel
+cells that share a pixel are then counted as independent; the inference's noise
+per group of psi bins (`cornercam`, measured on the data) absorbs that.
 ``n_pixels`` stays the image pixels the texels in view cover (uncapped), which
 the background and the inference report and test against ``min_pixels``, so a
 far, coarse view is not made available by its many sub-pixel cells (a moving
@@ -56,10 +56,10 @@ drive's first frame: 2.6k pixels in 18k cells). Two other weights, measured
 counts then add up to the pixels, fractional) 1/60 runs in time against 12/60
 for this rule; a cap at 1 pixel per texel instead of 2.25 flagged
 moving_walking_away APPROACHING as the car neared the corner (bench/detection),
-which 2.25 did in one start run of four (the cap's only effect on those
-drives; all at 1 cm texels). Texels outside the frame or behind the camera (the module doc of
-`geometry`: the sign of ``w``) are left out, so a cell's value is the mean of
-the texels seen.
+which 2.25 did in one start run of four (the cap's only effect on those drives;
+all at 1 cm texels). Texels outside the frame or behind the camera (the module
+doc of `geometry`: the sign of ``w``) are left out, so a cell's value is the
+mean of the texels seen.
 
 Texel size (`texel_for`, what the stabiliser node uses): the side of the finest
 ground footprint of a region pixel at the first homography, at most the node's
