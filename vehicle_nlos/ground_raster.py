@@ -156,6 +156,7 @@ class GroundRaster(GroundSampler):
     _X: np.ndarray = field(init=False, repr=False)  # (T,) ground X of the region's texel centres
     _Y: np.ndarray = field(init=False, repr=False)  # (T,) ground Y
     _cells: np.ndarray = field(init=False, repr=False)  # (T,) intp cell of each texel
+    _all: tuple[np.ndarray, np.ndarray] = field(init=False, repr=False)  # texels per cell and 1 / that, all in view
     _texels: TexelMaps | None = field(init=False, default=None, repr=False)
 
     def __post_init__(self) -> None:
@@ -173,6 +174,7 @@ class GroundRaster(GroundSampler):
         inside = (rho >= r.rho_min) & (rho <= r.rho_max)
         psi = np.arctan2(X[inside], -Y[inside])
         self._cells = self.grid.cell_index(psi, rho[inside], inside=True)
+        self._all = self._texels_per_cell(self._cells)
         self._X, self._Y = (np.ascontiguousarray(c[inside], dtype=np.float32) for c in (X, Y))
 
     def maps_parts(self) -> tuple[tuple[str, int, type], ...]:
@@ -230,13 +232,13 @@ class GroundRaster(GroundSampler):
             u = (G[0, 0] * X + G[0, 1] * Y + G[0, 2]) / wt
             v = (G[1, 0] * X + G[1, 1] * Y + G[1, 2]) / wt
         seen = (np.sign(wt) == front_sign(H, self.image_shape)) & (u >= 0) & (u <= w - 1) & (v >= 0) & (v <= h - 1)
-        if seen.all():  # the whole region in view: no gather (a third of the time for 185k texels)
-            cell = self._cells
+        if seen.all():  # the whole region in view: no gather, no count (half the time for 185k texels)
+            cell, (texels, inv) = self._cells, self._all
         else:
             idx = np.flatnonzero(seen)
             u, v, wt, cell = u[idx], v[idx], wt[idx], self._cells[idx]
+            texels, inv = self._texels_per_cell(cell)
         n = cell.size
-        n_cells = self.grid.n_psi * self.grid.n_rho
         if n:
             u0, v0 = int(np.floor(u.min())), int(np.floor(v.min()))
             u1, v1 = min(w, int(np.ceil(u.max())) + 2), min(h, int(np.ceil(v.max())) + 2)
@@ -246,16 +248,18 @@ class GroundRaster(GroundSampler):
         # w = H[2] . (u, v, 1) is 1 / wt for the pixel G maps the texel to
         r = np.abs(wt, dtype=np.float64)
         covered = (self.texel_m ** 2 / abs(np.linalg.det(H))) / (r * r * r)
-        texels = np.bincount(cell, minlength=n_cells)
-        pixels = np.bincount(cell, weights=covered, minlength=n_cells)
-        sampled = np.bincount(cell, weights=np.minimum(covered, TEXEL_MAX_PIXELS), minlength=n_cells)
+        sampled = np.bincount(cell, weights=np.minimum(covered, TEXEL_MAX_PIXELS), minlength=texels.size)
         counts = np.where(texels > 0, np.maximum(np.rint(sampled), 1), 0).astype(np.int32).reshape(self.grid.shape)
         maps = []
         for c, o in ((u, u0), (v, v0)):
             m = np.zeros(-(-n // _ROW) * _ROW, np.float32)
             np.subtract(c, np.float32(o), out=m[:n])
             maps.append(m.reshape(-1, _ROW))
-        with np.errstate(divide="ignore"):
-            inv = np.where(texels > 0, 1.0 / texels, 0.0)
         return TexelMaps(H=H.copy(), map_u=maps[0], map_v=maps[1], crop=(v0, v1, u0, u1), n=int(n),
-                       cell=cell, inv_texels=inv, counts=counts, n_pixels=int(round(float(pixels.sum()))))
+                       cell=cell, inv_texels=inv, counts=counts, n_pixels=int(round(float(covered.sum()))))
+
+    def _texels_per_cell(self, cell: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Texels per cell (flat) of the texels in ``cell``, and 1 / that (0 where none)."""
+        texels = np.bincount(cell, minlength=self.grid.n_psi * self.grid.n_rho)
+        with np.errstate(divide="ignore"):
+            return texels, np.where(texels > 0, 1.0 / texels, 0.0)
