@@ -21,7 +21,7 @@ stabilizer:
     # (6/16), 24/24 (24/24); bench/detection 3/15 (2/15), 10/10 (10/10), bearing error median 3.8 deg (2.8);
     # --reseed 1000/2000/3000 2/45 (2/45), 29/30 (29/30). At most 1 cm instead: 960x540 22/24 clean
     # (moving_walking_away, as the car passes the corner). Cost: a new homography's texels are placed in the
-    # tracker process (~2 ms for the 140k texels of 7 mm, ~5 ms for the 185k of a 1280x720 camera's 6 mm);
+    # tracker process (~1.5 ms for the 140k texels of 7 mm, ~3 ms for the 185k of a 1280x720 camera's 6 mm);
     # bench/throughput's 960x540 replay runs at about the rate of binning pixels or of 1 cm texels (interleaved
     # runs, a slow phase of the machine: 95 / 100 frames/s against 96 / 103 and 90 / 109)
     sample_raster_m: 0.007  # 0: bin pixels
