@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
@@ -132,6 +133,27 @@ def test_a_repeated_homography_reuses_where_the_texels_fall():
     placed = raster._texels
     raster.sample(np.ones(SHAPE, np.uint8), H0.copy())
     assert raster._texels is placed
+
+
+@pytest.mark.parametrize("shift_px", [0.0, 200.0])
+def test_a_cell_is_the_mean_of_its_texels_in_view_whether_all_or_some_are(shift_px):
+    """A region wholly in view (no shift) takes its texels per cell from construction, a region partly
+    out of the frame (the image shifted 200 px) counts the ones it sees: both give each cell the mean
+    of its texels' values in view and the pixel cover of those texels."""
+    raster = GroundRaster(REGION, SHAPE, H0)
+    H = H0 @ np.array([[1.0, 0.0, shift_px], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])  # pixel u -> ground of u + shift
+    maps = raster.compute_maps(H)
+    assert (maps.n == raster._X.size) == (shift_px == 0.0) and maps.n > 1000
+    texels = np.bincount(maps.cell, minlength=maps.inv_texels.size)
+    assert np.array_equal(maps.inv_texels, np.where(texels > 0, 1.0 / np.maximum(texels, 1), 0.0))
+    assert np.array_equal(maps.counts.ravel() > 0, texels > 0)
+    image = np.random.default_rng(5).integers(0, 255, SHAPE, dtype=np.uint8)
+    raster.adopt(maps)
+    values, mask, n = raster.sample(image, H)
+    v0, _, u0, _ = maps.crop
+    at = cv2.remap(image[v0:, u0:].astype(np.float32), maps.map_u, maps.map_v, cv2.INTER_LINEAR).ravel()[:maps.n]
+    expected = np.bincount(maps.cell, weights=at, minlength=texels.size) / np.maximum(texels, 1)
+    assert np.allclose(values.ravel()[texels > 0], expected[texels > 0], atol=1e-3) and n == maps.n_pixels
 
 
 def test_a_region_out_of_view_is_all_masked_and_bad_settings_are_refused():
