@@ -231,25 +231,32 @@ class GroundRaster(GroundSampler):
         with np.errstate(divide="ignore", invalid="ignore"):
             u = (G[0, 0] * X + G[0, 1] * Y + G[0, 2]) / wt
             v = (G[1, 0] * X + G[1, 1] * Y + G[1, 2]) / wt
-        seen = (np.sign(wt) == front_sign(H, self.image_shape)) & (u >= 0) & (u <= w - 1) & (v >= 0) & (v <= h - 1)
-        if seen.all():  # the whole region in view: no gather, no count (half the time for 185k texels)
+        front = front_sign(H, self.image_shape)
+        box = u.min(), u.max(), v.min(), v.max()  # NaN (a texel on the horizon) fails every test below
+        if (wt.min() > 0 if front > 0 else wt.max() < 0) and box[0] >= 0 and box[1] <= w - 1 and box[2] >= 0 \
+                and box[3] <= h - 1:  # the whole region in view: no mask, no gather, no count
             cell, (texels, inv) = self._cells, self._all
         else:
+            seen = (np.sign(wt) == front) & (u >= 0) & (u <= w - 1) & (v >= 0) & (v <= h - 1)
             idx = np.flatnonzero(seen)
             u, v, wt, cell = u[idx], v[idx], wt[idx], self._cells[idx]
             texels, inv = self._texels_per_cell(cell)
+            box = (u.min(), u.max(), v.min(), v.max()) if idx.size else None
         n = cell.size
         if n:
-            u0, v0 = int(np.floor(u.min())), int(np.floor(v.min()))
-            u1, v1 = min(w, int(np.ceil(u.max())) + 2), min(h, int(np.ceil(v.max())) + 2)
+            u0, v0 = int(np.floor(box[0])), int(np.floor(box[2]))
+            u1, v1 = min(w, int(np.ceil(box[1])) + 2), min(h, int(np.ceil(box[3])) + 2)
         else:
             u0 = v0 = u1 = v1 = 0
         # pixels a texel covers: its area over the ground footprint of a pixel there, |det H| / w^3, where
         # w = H[2] . (u, v, 1) is 1 / wt for the pixel G maps the texel to
         r = np.abs(wt, dtype=np.float64)
-        covered = (self.texel_m ** 2 / abs(np.linalg.det(H))) / (r * r * r)
+        covered = r * r
+        covered *= r
+        np.divide(self.texel_m ** 2 / abs(np.linalg.det(H)), covered, out=covered)
         sampled = np.bincount(cell, weights=np.minimum(covered, TEXEL_MAX_PIXELS), minlength=texels.size)
-        counts = np.where(texels > 0, np.maximum(np.rint(sampled), 1), 0).astype(np.int32).reshape(self.grid.shape)
+        # a cell with texels has a weight of at least 1; one without has none (its sum is 0)
+        counts = np.maximum(np.rint(sampled), texels > 0).astype(np.int32).reshape(self.grid.shape)
         maps = []
         for c, o in ((u, u0), (v, v0)):
             m = np.zeros(-(-n // _ROW) * _ROW, np.float32)
