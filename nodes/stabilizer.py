@@ -3,7 +3,7 @@
 Subscribes ``camera/image_raw`` (`Image`, mono8 or bgr8), publishes ``ground/patch``
 (`GroundPatch`) for every frame. The tracking is `vehicle_nlos.stabilize.Stabilizer`
 (pure), the resampling of the observation region `vehicle_nlos.ground_raster.GroundRaster`
-(texels of `ground_raster.texel_for`, at most ``sample_raster_m``) or, with ``sample_raster_m`` 0,
+(texels as fine as the camera's finest pixel footprint on the region, at most ``sample_raster_m``) or, with ``sample_raster_m`` 0,
 `vehicle_nlos.geometry.GroundSampler`;
 this shell maps parameters and messages. The first frame's homography is the
 ``image_to_ground`` parameter (9 floats) or, when that is empty, the ``drive``'s
@@ -26,7 +26,7 @@ from vehicle_nlos import msgs
 from vehicle_nlos.camera import source_for_drive
 from vehicle_nlos.errors import GeometryError, ParameterError
 from vehicle_nlos.geometry import GroundSampler, Region, as_homography, block_for
-from vehicle_nlos.ground_raster import TEXEL_RANGE_M, GroundRaster, texel_for
+from vehicle_nlos.ground_raster import TEXEL_RANGE_M, GroundRaster
 from vehicle_nlos.runtime import Node, Param
 from vehicle_nlos.stabilize import StabConfig, StabResult, Stabilizer as Tracker
 from vehicle_nlos.stabilize_process import TrackerProcess
@@ -174,9 +174,8 @@ class Stabilizer(Node):
         raster = self.param("sample_raster_m")
         try:
             if raster > 0:
-                texel = texel_for(self.region, shape, self.H0, raster)
-                self.log.info("ground sampled through %.1f mm texels", texel * 1000)
-                self.sampler = GroundRaster(self.region, shape, self.H0, texel_m=texel)
+                self.sampler = GroundRaster(self.region, shape, self.H0, texel_m=None, largest_texel_m=raster)
+                self.log.info("ground sampled through %.1f mm texels", self.sampler.texel_m * 1000)
             else:
                 block = block_for(shape[1], self.param("sample_max_width"))
                 self.sampler = GroundSampler(self.region, shape, self.H0, block=block)

@@ -12,7 +12,7 @@ import pytest
 from vehicle_nlos import drive as drive_format
 from vehicle_nlos import geometry as g
 from vehicle_nlos.errors import GeometryError
-from vehicle_nlos.ground_raster import TEXEL_MAX_PIXELS, TEXEL_RANGE_M, GroundRaster, texel_for
+from vehicle_nlos.ground_raster import TEXEL_MAX_PIXELS, TEXEL_RANGE_M, GroundRaster
 
 ROOT = Path(__file__).resolve().parents[1]
 H0 = drive_format.load(ROOT / "sim_data" / "parked_approach" / "drive.yaml").image_to_ground
@@ -56,16 +56,27 @@ def test_a_cell_weighs_the_pixels_its_texels_sample_a_bilinear_sample_at_most_pe
 
 
 def test_the_texel_is_the_finest_pixel_footprint_on_the_region_within_its_bounds():
-    """`texel_for`: this 640x360 view's finest region pixel covers 0.9 cm of floor; a camera of twice the
-    resolution halves it; the largest texel allowed and the 2 mm floor bound it."""
+    """``texel_m`` None: this 640x360 view's finest region pixel covers 0.9 cm of floor; a camera of twice
+    the resolution halves it; the largest texel allowed and the 2 mm floor bound it; the grid is the one
+    of a given texel, and a raster made with the texel found is the same raster."""
     (v0, _, u0, _), inside, *_ = g.GroundSampler(REGION, SHAPE, H0)._region_pixels(H0)
     pv, pu = np.nonzero(inside)
     finest = math.sqrt(g.footprint_area(H0, pu + u0 + 0.0, pv + v0 + 0.0).min())
-    assert 0.008 < finest < 0.01 and texel_for(REGION, SHAPE, H0, 0.01) == pytest.approx(finest)
+
+    def texel(shape, H, largest):
+        return GroundRaster(REGION, shape, H, texel_m=None, largest_texel_m=largest).texel_m
+
+    found = GroundRaster(REGION, SHAPE, H0, texel_m=None, largest_texel_m=0.01)
+    assert 0.008 < finest < 0.01 and found.texel_m == pytest.approx(finest)
+    given = GroundRaster(REGION, SHAPE, H0, texel_m=found.texel_m)
+    assert given.grid == found.grid and np.array_equal(given._cells, found._cells)
     half = np.diag([0.5, 0.5, 1.0])  # 1280x720 pixels of the same view: (u, v) -> (u / 2, v / 2)
-    assert texel_for(REGION, (720, 1280), H0 @ half, 0.01) == pytest.approx(finest / 2, rel=0.02)
-    assert texel_for(REGION, SHAPE, H0, 0.005) == 0.005
-    assert texel_for(REGION, (2880, 5120), H0 @ np.diag([0.125, 0.125, 1.0]), 0.01) == TEXEL_RANGE_M[0]
+    assert texel((720, 1280), H0 @ half, 0.01) == pytest.approx(finest / 2, rel=0.02)
+    assert texel(SHAPE, H0, 0.005) == 0.005
+    eighth = np.diag([0.125, 0.125, 1.0])
+    assert texel((2880, 5120), H0 @ eighth, 0.01) == TEXEL_RANGE_M[0]
+    with pytest.raises(GeometryError, match="texel size"):
+        GroundRaster(REGION, SHAPE, H0, texel_m=None, largest_texel_m=0.5)
 
 
 def test_cells_take_the_floor_under_them():

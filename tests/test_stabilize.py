@@ -469,7 +469,7 @@ def test_parameter_file_equals_the_defaults():
 
 # ------------------------------------------------------------------ the node
 def test_node_publishes_ground_patches_and_flags_bad_frames(moving):
-    from vehicle_nlos.ground_raster import texel_for
+    from vehicle_nlos.ground_raster import GroundRaster
     from vehicle_nlos.nodes.stabilizer import Stabilizer as Node
     from vehicle_nlos.runtime import DeterministicExecutor
 
@@ -490,7 +490,8 @@ def test_node_publishes_ground_patches_and_flags_bad_frames(moving):
     good, bad = seen[11], seen[6]
     assert good.n_pixels > 1000 and good.mask.any() and np.array_equal(good.counts > 0, good.mask)
     # by default through texels as fine as the finest pixel footprint on the region, at most 7 mm
-    assert node.sampler.texel_m == texel_for(node.region, frames[0].shape, Ht[0], 0.007) <= 0.007
+    finest = GroundRaster(node.region, frames[0].shape, Ht[0], texel_m=None, largest_texel_m=0.1).texel_m
+    assert node.sampler.texel_m == min(finest, 0.007)
     assert node.param("sample_raster_m") == 0.007
     assert good.quality.state == msgs.StabState.TRACKING and errors(good.H, Ht[11])[0] < 0.6
     assert bad.quality.state == msgs.StabState.LOST and not bad.mask.any() and bad.values.shape == good.values.shape

@@ -447,11 +447,13 @@ class GroundSampler:
         self._v = np.arange(h, dtype=np.float32)[:, None]
         self.grid = self._choose_grid()
 
-    def _choose_grid(self) -> PolarGrid:
+    def _choose_grid(self, areas: np.ndarray | None = None) -> PolarGrid:
+        """The grid of ``cell_size``, or of the median footprint of the region pixels under ``H0``
+        (``areas``: those footprints, when the caller has them)."""
         r = self.region
         size = self.cell_size
         if size is None:
-            size = float(np.sqrt(np.median(self.footprint_areas(self.H0))))
+            size = float(np.sqrt(np.median(self.footprint_areas(self.H0) if areas is None else areas)))
         if not (size > 0 and math.isfinite(size)):
             raise GeometryError(f"ground cell size {size!r}: expected a positive number of metres")
         n_rho = max(1, int(round((r.rho_max - r.rho_min) / size)))

@@ -61,7 +61,7 @@ all at 1 cm texels). Texels outside the frame or behind the camera (the module
 doc of `geometry`: the sign of ``w``) are left out, so a cell's value is the
 mean of the texels seen.
 
-Texel size (`texel_for`, what the stabiliser node uses): the side of the finest
+Texel size (``texel_m`` None, what the stabiliser node uses): the side of the finest
 ground footprint of a region pixel at the first homography, at most the node's
 ``sample_raster_m`` (7 mm) and at least 2 mm. Coarser than the pixels, texels
 leave pixels unused (a texel is one bilinear sample); finer, they cost more and
@@ -103,22 +103,13 @@ import cv2
 import numpy as np
 
 from vehicle_nlos.errors import GeometryError
-from vehicle_nlos.geometry import GroundSampler, Region, as_homography, front_sign
+from vehicle_nlos.geometry import GroundSampler, PolarGrid, as_homography, front_sign
 
 _ROW = 256  # texels per row of the remap maps (cv2.remap takes at most 32767 columns)
 TEXEL_RANGE_M = (0.002, 0.1)  # finer: millions of texels over a 3 m region, for no pixel footprint that small
 # a bilinear sample's noise variance is (2/3)^2 of a pixel's, averaged over where it falls between four pixels:
 # a texel coarser than the pixels is worth 2.25 pixels however many it spans (module doc: Counts)
 TEXEL_MAX_PIXELS = 2.25
-
-
-def texel_for(region: Region, image_shape: tuple[int, ...], H0: np.ndarray, largest_m: float) -> float:
-    """The texel for a camera: the side of the finest ground footprint of a region pixel under ``H0``, at most
-    ``largest_m`` and at least ``TEXEL_RANGE_M[0]`` (module doc: Texel size). GeometryError if the region is
-    not in view."""
-    sampler = GroundSampler(region, image_shape, H0)
-    finest = float(np.sqrt(sampler.footprint_areas(sampler.H0).min()))
-    return float(np.clip(finest, TEXEL_RANGE_M[0], largest_m))
 
 
 @dataclass(slots=True)
@@ -150,9 +141,13 @@ class TexelMaps:
 
 @dataclass
 class GroundRaster(GroundSampler):
-    """`GroundSampler` through ground texels of ``texel_m`` metres (module doc)."""
+    """`GroundSampler` through ground texels of ``texel_m`` metres (module doc); ``texel_m`` None: the side of
+    the finest ground footprint of a region pixel under ``H0``, at most ``largest_texel_m`` and at least
+    ``TEXEL_RANGE_M[0]`` (module doc: Texel size), found in the pass over the region's pixels that chooses
+    the grid (and then ``texel_m`` holds it)."""
 
-    texel_m: float = 0.005
+    texel_m: float | None = 0.005
+    largest_texel_m: float = TEXEL_RANGE_M[1]
     _X: np.ndarray = field(init=False, repr=False)  # (T,) ground X of the region's texel centres
     _Y: np.ndarray = field(init=False, repr=False)  # (T,) ground Y
     _cells: np.ndarray = field(init=False, repr=False)  # (T,) intp cell of each texel
@@ -161,8 +156,10 @@ class GroundRaster(GroundSampler):
 
     def __post_init__(self) -> None:
         lo, hi = TEXEL_RANGE_M
-        if not lo <= self.texel_m <= hi:
-            raise GeometryError(f"texel size {self.texel_m!r} m: expected {lo}-{hi} m")
+        for name in ("texel_m", "largest_texel_m"):
+            size = getattr(self, name)
+            if size is not None and not lo <= size <= hi:
+                raise GeometryError(f"texel size {size!r} m: expected {lo}-{hi} m")
         if self.block != 1:
             raise GeometryError("a ground raster samples texels, not pixel blocks (block must be 1)")
         super().__post_init__()
@@ -176,6 +173,12 @@ class GroundRaster(GroundSampler):
         self._cells = self.grid.cell_index(psi, rho[inside], inside=True)
         self._all = self._texels_per_cell(self._cells)
         self._X, self._Y = (np.ascontiguousarray(c[inside], dtype=np.float32) for c in (X, Y))
+
+    def _choose_grid(self, areas: np.ndarray | None = None) -> PolarGrid:
+        if self.texel_m is None:
+            areas = self.footprint_areas(self.H0)
+            self.texel_m = float(np.clip(np.sqrt(areas.min()), TEXEL_RANGE_M[0], self.largest_texel_m))
+        return super()._choose_grid(areas)
 
     def maps_parts(self) -> tuple[tuple[str, int, type], ...]:
         """``(name, most elements, dtype)`` of each array of `compute_maps`'s maps' `TexelMaps.to_parts`."""
