@@ -3,8 +3,8 @@
 Subscribes ``camera/image_raw`` (`Image`, mono8 or bgr8), publishes ``ground/patch``
 (`GroundPatch`) for every frame. The tracking is `vehicle_nlos.stabilize.Stabilizer`
 (pure), the resampling of the observation region `vehicle_nlos.ground_raster.GroundRaster`
-(texels as fine as the camera's finest pixel footprint on the region, at most ``sample_raster_m``) or, with ``sample_raster_m`` 0,
-`vehicle_nlos.geometry.GroundSampler`;
+(texels as fine as the camera's finest pixel footprint on the region, at most
+``sample_raster_m``) or, with ``sample_raster_m`` 0, `vehicle_nlos.geometry.GroundSampler`;
 this shell maps parameters and messages. The first frame's homography is the
 ``image_to_ground`` parameter (9 floats) or, when that is empty, the ``drive``'s
 ``corner.image_to_ground``. An invalid image, a lost track or a region the camera
