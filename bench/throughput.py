@@ -15,9 +15,10 @@ One run, on the same drive per image size (960x540 and 1280x720 by default):
    hand to its tracker process) and the peak RSS of the replay (the
    tracker process's peak added);
 3. frame-to-CAN latency on the ThreadedExecutor: the replay graph with
-   camera_ingest replaced by a bench source that decodes the same video (in a
-   read-ahead thread, as a camera driver grabs in its own) and publishes one
-   frame every 1/30 s stamped with CLOCK_MONOTONIC at publish, and can_alert
+   camera_ingest replaced by a bench source that publishes one frame of the same
+   video every 1/30 s, decoding each at its tick (as a camera driver's grabber
+   thread decodes a frame when it arrives, after the graph has finished the one
+   before) and stamping it with CLOCK_MONOTONIC at publish, and can_alert
    by a subclass that timestamps, after each send returned, (a) every
    detection taken (the alert state that the next NLOS_ALERT carries; a
    level change is sent inside this call) and (b) the level-change
@@ -25,8 +26,12 @@ One run, on the same drive per image size (960x540 and 1280x720 by default):
    are timed per frame, so each latency splits into the nodes' own time for
    that frame and the time it waited (``--compare-queued``: the same with a
    thread hand-over per node, ``ThreadedExecutor(inline=False)``;
+   ``--compare-decode-ahead``: the same with a read-ahead thread decoding
+   frame k+1 as soon as frame k is taken, i.e. beside the graph's work on
+   frame k, which a camera at 30 fps does not do (this bench's model before;
+   ~2-3 ms more p50 at 960x540);
    ``--compare-predecoded``: the same with the camera's frames decoded before
-   the run, i.e. without the host decoding beside the graph, as with DepthAI);
+   the run, i.e. without the host decoding at all, as with DepthAI);
 4. memory flatness: the bench drive looped (its video is a ping-pong of the
    rendered frames, so the loop is seamless) through the deterministic
    executor for 10 minutes of drive time, faster than real time; the RSS of
@@ -53,7 +58,8 @@ The machine is shared (2 cores, other jobs running): absolute figures are
 noisy; the ratios measured in this one run are what the targets compare.
 
     python bench/throughput.py [--sizes 960x540,1280x720] [--repeat 2] [--skip-memory] [--skip-latency]
-                               [--latency-s 20] [--compare-queued] [--compare-predecoded] [--compare-blocks]
+                               [--latency-s 20] [--compare-queued] [--compare-decode-ahead] [--compare-predecoded]
+                               [--compare-blocks]
                                [--memory-minutes 10] [--memory-size 960x540]
 
 At the end, one summary table with the figures issue 8 names, then the targets.
@@ -306,22 +312,30 @@ class PacedCamera(SourceNode):
     """Bench source: plays a drive's video (looping) at one frame per 1/fps s of wall time, stamped with
     CLOCK_MONOTONIC at publish (the live cameras' clock), like a camera driver would.
 
-    ``predecoded_s`` 0: the video is decoded while the graph runs, in a read-ahead thread (as a V4L2
-    driver decodes MJPG in its grabber thread), so the frame is ready at its tick. ``predecoded_s`` > 0:
-    that many seconds of frames are decoded before the run and played back and forth (as a DepthAI
-    camera hands over frames its own chip made): the graph's latency without the host decoding."""
+    ``predecoded_s`` 0: the video is decoded while the graph runs. By default (``decode_ahead`` false)
+    frame k is decoded when its tick comes, in this source's thread, and published (stamped) once it is
+    decoded: as a V4L2 driver's grabber thread decodes an MJPG frame when the frame arrives, 1/fps s after
+    the one before, when the graph has finished that one. ``decode_ahead``: a read-ahead thread decodes the
+    next frames as soon as one is taken, so frame k+1 is decoded while the graph works on frame k, which no
+    camera at this rate does (the old model, a diagnostic). ``predecoded_s`` > 0: that many seconds of
+    frames are decoded before the run and played back and forth (as a DepthAI camera hands over frames
+    its own chip made): the graph's latency without the host decoding."""
 
     PARAMS = {
         "drive": Param("", "drive.yaml whose video is played"),
         "fps": Param(30.0, "publish rate (frames/s)", min=1.0, max=1000.0),
         "duration_s": Param(20.0, "stop after this many seconds", min=0.1),
         "predecoded_s": Param(0.0, "decode this many seconds up front and loop them (0: decode live)", min=0.0),
+        "decode_ahead": Param(False, "decode live in a read-ahead thread, the next frame while the graph works on "
+                                     "this one (false: each frame at its tick)"),
     }
 
     def on_start(self) -> None:
         self.pub = self.create_publisher("camera/image_raw")
         self.drive = drive_format.load(self.param("drive"))
-        self.src = ReadAhead(source_for_drive(self.drive, encoding="mono8"), depth=2)
+        self.src = source_for_drive(self.drive, encoding="mono8")
+        if self.param("decode_ahead") or self.param("predecoded_s"):
+            self.src = ReadAhead(self.src, depth=2)
         self.src.open()
         self.frames = []
         if self.param("predecoded_s"):
@@ -350,7 +364,6 @@ class PacedCamera(SourceNode):
     def poll(self) -> bool:
         if self.seq >= self.n:
             return False
-        frame = self._next_frame()
         if self.t0 is None:
             self.t0 = time.monotonic()
         wait = self.t0 + self.seq * self.period - time.monotonic()
@@ -358,6 +371,7 @@ class PacedCamera(SourceNode):
             time.sleep(wait)
         elif wait < -self.period:
             self.late += 1
+        frame = self._next_frame()  # at the tick (from the read-ahead's queue with decode_ahead)
         stamp = time.monotonic()
         self.pub.publish(Image(stamp=stamp, seq=self.seq, valid=frame.valid,
                                image=frame.image if frame.valid else NO_IMAGE, encoding="mono8"))
@@ -378,13 +392,17 @@ class TimedCanAlert(CanAlert):
         self.alert_id = self.logic.codec.frame_id(ALERT)
         self.det_latency: list[tuple[int, float, float]] = []  # (seq, frame stamp, s from publish to taken)
         self.event_latency: list[float] = []  # s from frame publish to its level-change NLOS_ALERT sent
+        self.event_frames: list[tuple[float, str]] = []  # the frame stamp, and the frame and level, of each
         self.cyclic_age: list[float] = []  # age of the frame behind each periodic NLOS_ALERT when sent
         self._handling: float | None = None
         self._last_stamp: float | None = None
 
     def on_detection(self, msg: Detection) -> None:
         self._handling = msg.stamp
+        sent = len(self.event_latency)
         super().on_detection(msg)
+        if len(self.event_latency) > sent:
+            self.event_frames.append((msg.stamp, f"frame {msg.seq} {msg.level.name}"))
         self._handling = None
         self._last_stamp = msg.stamp
         self.det_latency.append((msg.seq, msg.stamp, time.monotonic() - msg.stamp))
@@ -453,7 +471,9 @@ class LatencyFigures:
     work_p99_ms: float
     wait_p50_ms: float  # latency minus that: queues, thread and GIL hand-overs, the OS scheduler
     wait_p99_ms: float
-    events: list[float]
+    events: list[float]  # level-change sends after the first WARMUP_S, as for p50 and p99
+    event_frames: list[str]  # the frame and level of each
+    start_events: list[str]  # the ones left out: latency, frame and level (the first frame pays the set-up)
     cyclic_p50_ms: float
     cyclic_p99_ms: float
     late_ticks: int
@@ -461,10 +481,11 @@ class LatencyFigures:
 
 
 def latency(drive_yaml: Path, launch_file: Path | None, seconds: float, inline: bool = True,
-            predecoded_s: float = 0.0, stabilizer: dict | None = None) -> LatencyFigures:
+            predecoded_s: float = 0.0, stabilizer: dict | None = None, decode_ahead: bool = False) -> LatencyFigures:
     specs = _launch(drive_yaml, launch_file)
     specs = _swap(specs, "camera_ingest", "paced_camera", {"drive": str(drive_yaml), "fps": 30.0,
-                                                           "duration_s": seconds, "predecoded_s": predecoded_s})
+                                                           "duration_s": seconds, "predecoded_s": predecoded_s,
+                                                           "decode_ahead": decode_ahead})
     work: dict[int, float] = {}
     timed_specs = []
     for spec in specs:
@@ -489,11 +510,15 @@ def latency(drive_yaml: Path, launch_file: Path | None, seconds: float, inline: 
     wait = [dt - w for (_, dt), w in zip(kept, own)]
     dropped = sum(ex.topic_stats(t).dropped for t in ex.monitor.topics())
     ms = 1e3
+    events = [(dt * ms, what) for dt, (stamp, what) in zip(can_node.event_latency, can_node.event_frames)
+              if stamp >= t_start]
+    start = [f"{dt * ms:.1f} ms ({what})" for dt, (stamp, what) in zip(can_node.event_latency, can_node.event_frames)
+             if stamp < t_start]
     return LatencyFigures(cam.seq, len(can_node.det_latency), pct(lat, 0.5) * ms, pct(lat, 0.99) * ms,
                           max(lat, default=float("nan")) * ms, pct(own, 0.5) * ms, pct(own, 0.99) * ms,
-                          pct(wait, 0.5) * ms, pct(wait, 0.99) * ms, [e * ms for e in can_node.event_latency],
-                          pct(can_node.cyclic_age, 0.5) * ms, pct(can_node.cyclic_age, 0.99) * ms, cam.late,
-                          dropped)
+                          pct(wait, 0.5) * ms, pct(wait, 0.99) * ms, [e for e, _ in events],
+                          [what for _, what in events], start, pct(can_node.cyclic_age, 0.5) * ms,
+                          pct(can_node.cyclic_age, 0.99) * ms, cam.late, dropped)
 
 
 def print_latency(lat: LatencyFigures, seconds: float, label: str) -> None:
@@ -505,8 +530,12 @@ def print_latency(lat: LatencyFigures, seconds: float, label: str) -> None:
           f"max {lat.max_ms:.1f} ms")
     print(f"      = the nodes' own time for the frame  p50 {lat.work_p50_ms:5.1f} ms, p99 {lat.work_p99_ms:5.1f} ms")
     print(f"      + waiting (queues, hand-overs, CPU)  p50 {lat.wait_p50_ms:5.1f} ms, p99 {lat.wait_p99_ms:5.1f} ms")
-    ev = ", ".join(f"{e:.1f}" for e in lat.events) or "none"
-    print(f"    frame publish -> level-change NLOS_ALERT sent (sent at once): {len(lat.events)} frames: {ev} ms")
+    ev = ", ".join(f"{e:.1f} ({what})" for e, what in zip(lat.events, lat.event_frames)) or "none"
+    print(f"    frame publish -> level-change NLOS_ALERT sent (sent at once; first {WARMUP_S:.0f} s left out): "
+          f"{len(lat.events)} frames: {ev} ms")
+    if lat.start_events:
+        print(f"      left out, in the first {WARMUP_S:.0f} s (frame 0 also sets the stabiliser up): "
+              f"{', '.join(lat.start_events)}")
     print(f"    periodic NLOS_ALERT (10 Hz cycle): age of its frame when sent p50 {lat.cyclic_p50_ms:.1f} ms, "
           f"p99 {lat.cyclic_p99_ms:.1f} ms (bounded by the 100 ms cycle + the above)")
 
@@ -616,6 +645,9 @@ def main() -> int:
     ap.add_argument("--latency-s", type=float, default=20.0, help="seconds of 30 fps frames per size")
     ap.add_argument("--compare-queued", action="store_true",
                     help="also measure the latency with every node taking its messages in its own thread")
+    ap.add_argument("--compare-decode-ahead", action="store_true",
+                    help="also measure the latency with the camera decoding the next frame while the graph works "
+                         "on this one (a read-ahead thread, not a camera's timing)")
     ap.add_argument("--compare-predecoded", action="store_true",
                     help="also measure the latency with a camera whose frames cost no host CPU (decoded up front)")
     ap.add_argument("--compare-blocks", action="store_true",
@@ -685,6 +717,9 @@ def main() -> int:
                 print_latency(latency(drive_yaml, args.launch, args.latency_s,
                                       stabilizer={"sample_max_width": BLOCKS_WIDTH}),
                               args.latency_s, f"sample_max_width {BLOCKS_WIDTH}: 2x2 pixel blocks (diagnostic)")
+            if args.compare_decode_ahead:
+                print_latency(latency(drive_yaml, args.launch, args.latency_s, decode_ahead=True), args.latency_s,
+                              "camera decoding ahead: frame k+1 while the graph works on frame k")
             if args.compare_predecoded:
                 print_latency(latency(drive_yaml, args.launch, args.latency_s, predecoded_s=UNIQUE_S),
                               args.latency_s, f"camera frames decoded up front, {UNIQUE_S:.0f} s played back and forth")
