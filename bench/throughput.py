@@ -440,9 +440,10 @@ def pct(values: list[float], q: float) -> float:
     return v[min(len(v) - 1, int(round(q * (len(v) - 1))))] if v else float("nan")
 
 
-def with_callback_timing(cls: type, work: dict[int, float]) -> type:
+def with_callback_timing(cls: type, work: dict[int, float], mine: dict[int, float] | None = None) -> type:
     """A subclass of node class ``cls`` adding the time of each message callback to ``work[msg.seq]``,
-    so a frame's latency splits into the nodes' own time for it and the time it waited."""
+    so a frame's latency splits into the nodes' own time for it and the time it waited (and, given
+    ``mine``, to ``mine[msg.seq]``: this node's own part)."""
 
     class Timed(cls):
         def create_subscription(self, topic, callback, **kwargs):
@@ -452,7 +453,10 @@ def with_callback_timing(cls: type, work: dict[int, float]) -> type:
                 try:
                     callback(msg)
                 finally:
-                    work[msg.seq] = work.get(msg.seq, 0.0) + time.perf_counter() - t0
+                    dt = time.perf_counter() - t0
+                    work[msg.seq] = work.get(msg.seq, 0.0) + dt
+                    if mine is not None:
+                        mine[msg.seq] = mine.get(msg.seq, 0.0) + dt
 
             return super().create_subscription(topic, timed, **kwargs)
 
@@ -474,6 +478,7 @@ class LatencyFigures:
     events: list[float]  # level-change sends after the first WARMUP_S, as for p50 and p99
     event_frames: list[str]  # the frame and level of each
     start_events: list[str]  # the ones left out: latency, frame and level (the first frame pays the set-up)
+    node_ms: dict[str, tuple[float, float]]  # per node, p50 and p99 of its own time for a frame (the frames kept)
     cyclic_p50_ms: float
     cyclic_p99_ms: float
     late_ticks: int
@@ -487,6 +492,7 @@ def latency(drive_yaml: Path, launch_file: Path | None, seconds: float, inline: 
                                                            "duration_s": seconds, "predecoded_s": predecoded_s,
                                                            "decode_ahead": decode_ahead})
     work: dict[int, float] = {}
+    by_node: dict[str, dict[int, float]] = {}
     timed_specs = []
     for spec in specs:
         if spec.name == "stabilizer":  # live, as in launch/vehicle.launch.yaml: no child process to wait for
@@ -495,7 +501,7 @@ def latency(drive_yaml: Path, launch_file: Path | None, seconds: float, inline: 
         if not issubclass(cls, SourceNode):
             exec_name = f"timed_{spec.exec}"
             registry.register_node(BENCH_PKG, exec_name, with_callback_timing(
-                TimedCanAlert if spec.name == "can_alert" else cls, work))
+                TimedCanAlert if spec.name == "can_alert" else cls, work, by_node.setdefault(spec.name, {})))
             spec = dataclasses.replace(spec, pkg=BENCH_PKG, exec=exec_name)
         timed_specs.append(spec)
     ex = ThreadedExecutor(shutdown_timeout_s=2.0, inline=inline)
@@ -514,10 +520,14 @@ def latency(drive_yaml: Path, launch_file: Path | None, seconds: float, inline: 
               if stamp >= t_start]
     start = [f"{dt * ms:.1f} ms ({what})" for dt, (stamp, what) in zip(can_node.event_latency, can_node.event_frames)
              if stamp < t_start]
+    node_ms = {}
+    for name, times in by_node.items():
+        mine = [times.get(seq, 0.0) for seq, _ in kept]
+        node_ms[name] = (pct(mine, 0.5) * ms, pct(mine, 0.99) * ms)
     return LatencyFigures(cam.seq, len(can_node.det_latency), pct(lat, 0.5) * ms, pct(lat, 0.99) * ms,
                           max(lat, default=float("nan")) * ms, pct(own, 0.5) * ms, pct(own, 0.99) * ms,
                           pct(wait, 0.5) * ms, pct(wait, 0.99) * ms, [e for e, _ in events],
-                          [what for _, what in events], start, pct(can_node.cyclic_age, 0.5) * ms,
+                          [what for _, what in events], start, node_ms, pct(can_node.cyclic_age, 0.5) * ms,
                           pct(can_node.cyclic_age, 0.99) * ms, cam.late, dropped)
 
 
@@ -530,6 +540,8 @@ def print_latency(lat: LatencyFigures, seconds: float, label: str) -> None:
           f"max {lat.max_ms:.1f} ms")
     print(f"      = the nodes' own time for the frame  p50 {lat.work_p50_ms:5.1f} ms, p99 {lat.work_p99_ms:5.1f} ms")
     print(f"      + waiting (queues, hand-overs, CPU)  p50 {lat.wait_p50_ms:5.1f} ms, p99 {lat.wait_p99_ms:5.1f} ms")
+    nodes = sorted(lat.node_ms.items(), key=lambda kv: -kv[1][0])
+    print("      the nodes' own time, p50 / p99 ms: " + ", ".join(f"{n} {a:.1f} / {b:.1f}" for n, (a, b) in nodes))
     ev = ", ".join(f"{e:.1f} ({what})" for e, what in zip(lat.events, lat.event_frames)) or "none"
     print(f"    frame publish -> level-change NLOS_ALERT sent (sent at once; first {WARMUP_S:.0f} s left out): "
           f"{len(lat.events)} frames: {ev} ms")
