@@ -72,6 +72,24 @@ def test_new_cells_start_from_their_first_value_and_wait_for_warm_up():
     assert not bg2.update(frame(rng, base, counts), both, counts, 31 / FPS).valid
 
 
+def test_a_moved_corner_frame_starts_the_background_over():
+    """The stabiliser moved its frame (``StabQuality.frame`` changed: the cells are other floor now):
+    the background is that frame's and warms up again; the same frame number keeps it."""
+    rng = np.random.default_rng(4)
+    base, counts, mask = floor(rng), np.ones(SHAPE, np.int32), np.ones(SHAPE, bool)
+    bg = GroundBackground(warmup_frames=10)
+    for k in range(20):
+        r = bg.update(frame(rng, base, counts), mask, counts, k / FPS, frame=0)
+    assert r.valid
+    other = floor(np.random.default_rng(5))  # the floor of the new frame's cells
+    r = bg.update(frame(rng, other, counts), mask, counts, 20 / FPS, frame=1)
+    assert not r.valid and r.reset and "corner frame moved" in r.reason
+    for k in range(21, 31):
+        r = bg.update(frame(rng, other, counts), mask, counts, k / FPS, frame=1)
+        assert r.valid == (k == 30), k  # 10 more observations into the new background first
+    assert np.abs(r.values).mean() < 2.0  # and it is the new floor's
+
+
 def test_exposure_jump_reinitialises_instead_of_a_huge_residual():
     rng = np.random.default_rng(2)
     base = floor(rng)

@@ -625,6 +625,31 @@ def test_committed_moving_drive_per_frame_errors(name):
     assert np.median(ground) < 2.0  # cm, RMS over the observation region
 
 
+def test_recentring_moves_the_published_frame_onto_the_measured_corner_once():
+    """moving_walking_away's calibration (the sim's 2 cm of camera height) puts the true corner 20 cm
+    from the origin: kept, that is 3-4 px at the corner after 3 s and grows as the car nears it. With
+    ``anchor_recentre_m`` the first keyframe's corner measurements move the published frame onto the
+    corner at ~0.5 s, once (``quality.frame`` 0 -> 1); the tracker's own estimate is unchanged."""
+    d = drive_format.load(ROOT / "sim_data/moving_walking_away/drive.yaml")
+    frames, Ht, _ = _decoded(d)
+    frames, Ht = frames[:90], Ht[:90]
+    _, kept = run(frames, Ht, H0=d.image_to_ground)
+    _, moved = run(frames, Ht, StabConfig(anchor_recentre_m=0.03), H0=d.image_to_ground)
+    epochs = [r.quality.frame for r in moved]
+    first = epochs.index(1)
+    assert 5 < first < 30 and epochs == [0] * first + [1] * (len(epochs) - first)
+    assert all(r.quality.frame == 0 for r in kept)
+    kept_px = [errors(r.H, h)[0] for r, h in zip(kept, Ht)]
+    moved_px = [errors(r.H, h)[0] for r, h in zip(moved, Ht)]
+    assert kept_px[-1] > 3.0 and max(moved_px[first:]) < 1.0, (kept_px[-1], max(moved_px[first:]))
+    for r in moved[first:]:  # the corner pixel reported is the published frame's origin
+        assert np.allclose(r.quality.corner_px, corner_px(r.H))
+    shift = moved[-1].H @ np.linalg.inv(kept[-1].H)  # published = shift @ tracked: a translation on the ground
+    shift /= shift[2, 2]
+    assert np.allclose(shift[:2, :2], np.eye(2), atol=1e-9) and np.allclose(shift[2, :2], 0, atol=1e-12)
+    assert 0.1 < np.hypot(*shift[:2, 2]) < 0.4  # the calibration's corner offset, ~0.2 m
+
+
 def test_committed_drive_black_run_is_flagged_and_recovered():
     d, frames, ref = _committed("moving_approach")
     f = list(frames[:120])

@@ -245,6 +245,7 @@ class GroundBackground:
         self._stamp: float | None = None
         self._gain = 1.0  # the last frame's global gain (1 right after a restart: the background is that frame)
         self._motion: TextureMotion | None = None
+        self._frame = 0  # the corner frame's epoch of the background (msgs.StabQuality.frame)
 
     def _restart(self, y: np.ndarray, obs: np.ndarray) -> None:
         self._bg = np.where(obs, y, 0.0).astype(np.float32)
@@ -252,16 +253,18 @@ class GroundBackground:
         self._gain = 1.0
 
     def update(self, values: np.ndarray, mask: np.ndarray, counts: np.ndarray | None, stamp: float,
-               n_pixels: int | None = None) -> BackgroundResult:
+               n_pixels: int | None = None, frame: int = 0) -> BackgroundResult:
         y = np.asarray(values, dtype=np.float32)
         n = mask.astype(np.int32) if counts is None else np.multiply(counts, mask, dtype=np.int32)
         obs = n > 0
         dt = 1 / 30 if self._stamp is None else max(stamp - self._stamp, 0.0)
         self._stamp = stamp
-        if self._bg is None or self._bg.shape != y.shape:  # first frame, or a new grid: start over
+        if self._bg is None or self._bg.shape != y.shape or frame != self._frame:  # first frame, new grid or frame
             reset = self._bg is not None
+            why = "corner frame moved: background restarted" if frame != self._frame and reset else "starting"
+            self._frame = frame
             self._restart(y, obs)
-            return self._invalid(y, reset=reset, reason="starting")
+            return self._invalid(y, reset=reset, reason=why)
         bg, k = self._bg, self._k
         w = np.multiply(n, k > 0, dtype=np.float32).ravel()  # observed cells that have a background
         wsum_bg = float(np.dot(w, bg.ravel()))

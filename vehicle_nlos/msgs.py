@@ -80,6 +80,7 @@ class StabQuality:
     reproj_px: float = float("nan")
     reproj_cm: float = float("nan")
     corner_px: tuple[float, float] = (float("nan"), float("nan"))
+    frame: int = 0  # the corner frame's epoch: it changes when the stabiliser moves the frame (cells are other floor)
 
 
 @dataclass(slots=True, kw_only=True)

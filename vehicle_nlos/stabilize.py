@@ -170,6 +170,7 @@ and by ``tests/test_stabilize.py`` on exact synthetic warps):
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, fields
 
@@ -242,6 +243,7 @@ class StabConfig:
     anchor_noise_px: float = 0.2  # error of one corner measurement (px): edges quantised to the pixel grid
     anchor_bias_px: float = 0.1  # ... and its constant part, which averaging over frames does not remove (px)
     anchor_min_samples: int = 3  # corner measurements a keyframe's frames need before it is corrected
+    anchor_recentre_m: float = 0.0  # the first anchor update knows the corner this well (m): frame moved to it (0: no)
 
     def __post_init__(self) -> None:
         if not 0.1 <= self.scale <= 1.0:
@@ -258,7 +260,7 @@ class StabConfig:
         acquire = f"1..anchor_acquire_px ({self.anchor_acquire_px})"
         anchor_ranges = {"anchor_search_px": (1, self.anchor_acquire_px, acquire),
                          "anchor_length_px": (10, math.inf, ">= 10 px"), "anchor_max_wall_deg": (0, 90, "0..90 deg"),
-                         "anchor_min_samples": (1, math.inf, ">= 1"),
+                         "anchor_min_samples": (1, math.inf, ">= 1"), "anchor_recentre_m": (0, 1, "0..1 m"),
                          "anchor_drift_m": (0, math.inf, ">= 0 m"), "anchor_drift_px": (0, math.inf, ">= 0 px"),
                          "anchor_noise_px": (1e-6, math.inf, "> 0 px"), "anchor_bias_px": (0, math.inf, ">= 0 px")}
         for name, (lo, hi, expected) in anchor_ranges.items():
@@ -459,6 +461,8 @@ class Stabilizer:
         self._anchor_vertical = np.array([0.0, -1.0])  # image direction of the vertical edge (last fit)
         self._anchor_signs = (0.0, 0.0)  # grey-level step signs of (wall base, vertical edge), once learnt
         self._anchor_hit = False  # the last measurement found the corner (the next may search its edges at once)
+        self._frame = np.eye(3)  # drive's ground frame -> published corner frame (`_recentre`)
+        self._epoch = 0  # how many times the published frame has moved (StabQuality.frame)
         self.frames = 0  # frames seen
         self.tracked = 0  # frames on which the tracker ran (not skipped as STATIC or rejected early)
 
@@ -527,7 +531,7 @@ class Stabilizer:
                                             dtype=np.float32)
         measure = cfg.corner_anchor and cfg.coarse_skip_max_px <= self._motion_px < math.inf
         self._upkeep = (G, H, img, small, dst[inl], gray if measure else None)
-        return StabResult(H.copy(), quality, True)
+        return self._result(H, quality, True)
 
     def maintain(self) -> None:
         """The keyframe upkeep of the last tracked frame: the corner measured on it (`corner_anchor`,
@@ -596,7 +600,7 @@ class Stabilizer:
         self._last_quality = msgs.StabQuality(state=StabState.STATIC, features=q.features, inliers=q.inliers,
                                               inlier_ratio=q.inlier_ratio, reproj_px=q.reproj_px,
                                               reproj_cm=q.reproj_cm, corner_px=q.corner_px)
-        return StabResult(self._H.copy(), self._last_quality, True)
+        return self._result(self._H, self._last_quality, True)
 
     # ----------------------------------------------------------------- helpers
     def _pyramid(self, gray: np.ndarray, half: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -612,7 +616,7 @@ class Stabilizer:
         self._since_valid += 1
         q = msgs.StabQuality(state=StabState.LOST, features=features)
         self._last_quality = q
-        return StabResult(self._H.copy(), q, False, reason)
+        return self._result(self._H, q, False, reason)
 
     def _initialise(self, img: np.ndarray, small: np.ndarray, thumb: np.ndarray, sharp: np.ndarray) -> StabResult:
         self._kf = self._new_keyframe(img, small, self._H0p.copy(), np.empty((0, 2)))
@@ -630,7 +634,7 @@ class Stabilizer:
         n = len(self._kf.pts)
         self._last_quality = msgs.StabQuality(state=StabState.TRACKING, features=n, inliers=n, inlier_ratio=1.0,
                                               reproj_px=0.0, reproj_cm=0.0, corner_px=self._corner_tuple(self._H))
-        return StabResult(self._H.copy(), self._last_quality, True)
+        return self._result(self._H, self._last_quality, True)
 
     def ground_mask(self, Hp: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
         """uint8 mask of the pixels of an image of ``shape`` that see the ground plane by ``Hp``."""
@@ -1004,6 +1008,34 @@ class Stabilizer:
         self._H /= self._H[2, 2]
         self._last_Hp = self._H @ self._Sinv
         self._remember_corner(self._H)
+        self._recentre()
+
+    def _recentre(self) -> None:
+        """If the anchor filter's first update (the first keyframe's corner measurements, ~0.5 s into a
+        moving drive) puts the corner under the drive's calibration to within ``anchor_recentre_m`` (each
+        axis' std), move the published frame onto it, once: the contract puts the origin at the corner,
+        and a calibration error (the sim's 2 cm of camera height: 22 cm at the corner from 13 m) otherwise
+        stays in every homography and grows in pixels as the car nears the corner. Only then: the
+        published quality's ``frame`` counts the move and the background starts over (its cells are other
+        floor now), which costs nothing while it is warming up anyway and would blind it later. The tracker
+        itself stays in the drive's frame. A parked camera does not measure the corner: it never moves."""
+        limit = self.cfg.anchor_recentre_m
+        a = self._anchor
+        if not limit > 0 or self._epoch or a.updates != 1 or math.sqrt(max(a.P[0, 0], a.P[1, 1])) > limit:
+            return
+        self._frame = np.array([[1.0, 0.0, -a.x[0]], [0.0, 1.0, -a.x[1]], [0.0, 0.0, 1.0]])
+        self._epoch = 1
+
+    def _result(self, H: np.ndarray, quality: msgs.StabQuality, valid: bool, reason: str = "") -> StabResult:
+        """The result in the published frame (`_recentre`): ``H`` and the corner pixel moved, the epoch set."""
+        if not self._epoch:
+            return StabResult(H.copy(), quality, valid, reason)
+        out = self._frame @ H
+        out /= out[2, 2]
+        q = dataclasses.replace(quality, frame=self._epoch)
+        if valid:
+            q.corner_px = self._corner_tuple(out)
+        return StabResult(out, q, valid, reason)
 
     def _make_keyframe(self, img: np.ndarray, small: np.ndarray, keep: np.ndarray) -> None:
         """The current frame becomes the keyframe: keep the tracked ground points, top up the rest."""
