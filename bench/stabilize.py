@@ -14,9 +14,12 @@ parked camera shakes, so those are scored too), prints (default settings, then t
 
 Errors score the tracking, not the drive's deliberate calibration error: the
 reference of frame t is the drive's H0 moved by the true motion,
-``H0 @ inv(T_0) @ T_t``. Alternatives: USAC_MAGSAC vs RANSAC, KLT vs ORB matching,
+``H0 @ inv(T_0) @ T_t`` (once the stabiliser has moved its frame onto the measured corner,
+``anchor_recentre_m``, that moved onto the true corner: the tracking and the corner's measurement
+are scored, the calibration's scale error is not). Alternatives: USAC_MAGSAC vs RANSAC, KLT vs ORB matching,
 full vs half resolution, the ground-edge margin (4 px also while moving, or 12 px always),
-the corner as a landmark (``corner_anchor``).
+the corner as a landmark (``corner_anchor``), and the frame moved onto the measured corner
+(``anchor_recentre_m``).
 
 One run is one sample: the keyframe chain is a random walk, and a change of 1e-4 px
 in one estimate can move a keyframe by a frame and a drive's p95 by 2-3x. So the
@@ -44,6 +47,11 @@ a frame wider than ``max_width`` (640 px) at half size, against full resolution.
 Measured: 960x540 corner median / p95 0.35 / 1.33 px, ground 0.76 cm (full
 resolution 0.38 / 1.67 px, 1.08 cm); 1280x720 0.33 / 1.24 px, 0.59 cm (full
 0.38 / 1.66 px, 0.72 cm): the targets below are met at both sizes.
+
+The committed 640x360 moving drives (summary lines): default 0.37 / 1.56 px, ground 1.48 cm;
+re-centred on the measured corner (``anchor_recentre_m`` 0.03, opt-in: stabilize.py, ``_recentre``)
+0.30 / 1.19 px, 1.35 cm -- its first keyframe's corner fixes the calibration's offset on 5 of the 8
+(moving_approach p95 3.39 -> 0.42 px), the other 3 never measure it to 3 cm and are unchanged.
 """
 
 from __future__ import annotations
@@ -71,6 +79,7 @@ VARIANTS = {
     "mask margin 4 px while moving too": {"mask_margin_moving_px": 0.0},
     "mask margin 12 px always": {"mask_margin_px": 12.0},
     "corner anchor off": {"corner_anchor": False},
+    "re-centred on the measured corner (anchor_recentre_m 0.03)": {"anchor_recentre_m": 0.03},
 }
 
 
@@ -92,12 +101,14 @@ def corner(H: np.ndarray) -> np.ndarray:
 
 def score(frames, truth, H0, cfg: StabConfig, fps: float) -> dict:
     M = H0 @ np.linalg.inv(truth[0])
+    g = M @ [0.0, 0.0, 1.0]  # the true corner under the drive's calibration: a re-centred frame's origin
+    recentred = np.array([[1.0, 0.0, -g[0] / g[2]], [0.0, 1.0, -g[1] / g[2]], [0.0, 0.0, 1.0]]) @ M
     st = Stabilizer(H0, frames[0].shape, cfg)
     h, w = frames[0].shape
     ce, ge, gmax, valid, inview = [], [], [], [], []
     for f, T in zip(frames, truth):
         r = st.update(f)
-        ref = M @ T
+        ref = (recentred if r.quality.frame else M) @ T
         c = corner(ref)
         ce.append(float(np.hypot(*(corner(r.H) - c))))
         pix = cv2.perspectiveTransform(REGION[None], np.linalg.inv(ref))[0]
@@ -115,7 +126,8 @@ def score(frames, truth, H0, cfg: StabConfig, fps: float) -> dict:
 
 
 START_FRAMES = (0, 3, 7, 10, 14, 17)
-SPREAD = {"default": StabConfig(), "corner anchor off": StabConfig(corner_anchor=False)}  # scored over START_FRAMES
+SPREAD = {"default": StabConfig(), "corner anchor off": StabConfig(corner_anchor=False),  # scored over START_FRAMES
+          "re-centred (anchor_recentre_m 0.03)": StabConfig(anchor_recentre_m=0.03)}
 
 
 def spread(frames, truth, H0, fps: float, cfg: StabConfig) -> dict:
