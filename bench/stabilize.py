@@ -18,8 +18,8 @@ reference of frame t is the drive's H0 moved by the true motion,
 ``anchor_recentre_m``, that moved onto the true corner: the tracking and the corner's measurement
 are scored, the calibration's scale error is not). Alternatives: USAC_MAGSAC vs RANSAC, KLT vs ORB matching,
 full vs half resolution, the ground-edge margin (4 px also while moving, or 12 px always),
-the corner as a landmark (``corner_anchor``), and the frame moved onto the measured corner
-(``anchor_recentre_m``).
+the corner as a landmark (``corner_anchor``), and the frame kept on the calibration instead of moved
+onto the measured corner (``anchor_recentre_m`` 0).
 
 One run is one sample: the keyframe chain is a random walk, and a change of 1e-4 px
 in one estimate can move a keyframe by a frame and a drive's p95 by 2-3x. So the
@@ -48,10 +48,10 @@ Measured: 960x540 corner median / p95 0.35 / 1.33 px, ground 0.76 cm (full
 resolution 0.38 / 1.67 px, 1.08 cm); 1280x720 0.33 / 1.24 px, 0.59 cm (full
 0.38 / 1.66 px, 0.72 cm): the targets below are met at both sizes.
 
-The committed 640x360 moving drives (summary lines): default 0.37 / 1.56 px, ground 1.48 cm;
-re-centred on the measured corner (``anchor_recentre_m`` 0.03, opt-in: stabilize.py, ``_recentre``)
-0.30 / 1.19 px, 1.35 cm -- its first keyframe's corner fixes the calibration's offset on 5 of the 8
-(moving_approach p95 3.39 -> 0.42 px), the other 3 never measure it to 3 cm and are unchanged.
+The committed 640x360 moving drives (summary lines): default 0.30 / 1.19 px, ground 1.35 cm;
+not re-centred on the measured corner (``anchor_recentre_m`` 0; stabilize.py, ``_recentre``) 0.37 /
+1.56 px, 1.48 cm -- the first keyframe's corner fixes the calibration's offset on 5 of the 8
+(moving_approach p95 3.39 -> 0.42 px); the other 3 never measure it to 3 cm and are the same.
 """
 
 from __future__ import annotations
@@ -79,7 +79,7 @@ VARIANTS = {
     "mask margin 4 px while moving too": {"mask_margin_moving_px": 0.0},
     "mask margin 12 px always": {"mask_margin_px": 12.0},
     "corner anchor off": {"corner_anchor": False},
-    "re-centred on the measured corner (anchor_recentre_m 0.03)": {"anchor_recentre_m": 0.03},
+    "not re-centred (anchor_recentre_m 0)": {"anchor_recentre_m": 0.0},
 }
 
 
@@ -127,7 +127,7 @@ def score(frames, truth, H0, cfg: StabConfig, fps: float) -> dict:
 
 START_FRAMES = (0, 3, 7, 10, 14, 17)
 SPREAD = {"default": StabConfig(), "corner anchor off": StabConfig(corner_anchor=False),  # scored over START_FRAMES
-          "re-centred (anchor_recentre_m 0.03)": StabConfig(anchor_recentre_m=0.03)}
+          "not re-centred (anchor_recentre_m 0)": StabConfig(anchor_recentre_m=0.0)}
 
 
 def spread(frames, truth, H0, fps: float, cfg: StabConfig) -> dict:

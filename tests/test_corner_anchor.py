@@ -16,7 +16,7 @@ import pytest
 from videos import read_video
 
 from vehicle_nlos import drive as drive_format
-from vehicle_nlos.corner_anchor import AnchorFilter, ground_jacobian, measure_corner
+from vehicle_nlos.corner_anchor import AnchorFilter, ground_jacobian, measure_corner, vertical_direction
 from vehicle_nlos.errors import ParameterError
 from vehicle_nlos.stabilize import StabConfig, Stabilizer
 
@@ -144,6 +144,31 @@ def _chain(use_filter: bool, seed: int) -> np.ndarray:
             e = e + f.update(seen, J, 10, 1 if k else 0)
         out.append(np.hypot(*np.linalg.solve(J, e)))
     return np.array(out)
+
+
+@pytest.mark.parametrize("pitch_deg, yaw_deg, roll_deg", [(12.0, 10.0, 0.0), (5.0, -30.0, 2.0), (25.0, 45.0, -1.0)])
+def test_the_vertical_direction_follows_from_the_ground_homography(pitch_deg, yaw_deg, roll_deg):
+    """For a camera with square pixels and the principal point at the centre, the image direction of a
+    vertical line through a ground point is found from the image-to-ground homography alone."""
+    w, h, f = 640, 360, 457.0
+    K = np.array([[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1.0]])
+    yaw, pitch, roll = map(math.radians, (yaw_deg, pitch_deg, roll_deg))
+    d = np.array([-math.sin(yaw), math.cos(yaw), 0.0])  # camera x right, y down, z forward (as the sim)
+    z = math.cos(pitch) * d + math.sin(pitch) * np.array([0, 0, -1.0])
+    x = np.array([math.cos(yaw), math.sin(yaw), 0.0])
+    y = np.cross(z, x)
+    x, y = math.cos(roll) * x + math.sin(roll) * y, -math.sin(roll) * x + math.cos(roll) * y
+    R = np.stack([x, y, z])
+    t = -R @ np.array([2.5, -12.0, 1.4])
+    P = K @ np.column_stack([R, t])  # world -> image
+    H = np.linalg.inv(P[:, [0, 1, 3]])  # image -> ground (Z = 0)
+    for ground in ((0.0, 0.0), (1.0, -3.0), (-0.5, -6.0)):
+        a, b = P @ [*ground, 0.0, 1.0], P @ [*ground, 1.0, 1.0]  # the foot and a point 1 m above it
+        pixel = a[:2] / a[2]
+        up = b[:2] / b[2] - pixel
+        found = vertical_direction(H, pixel, (h, w))
+        assert found is not None and abs(abs(float(found @ up)) / np.hypot(*up) - 1.0) < 1e-9
+    assert vertical_direction(np.diag([1.0, 1.0, 1.0]), np.zeros(2), (h, w)) is None  # no camera gives that
 
 
 def test_the_filter_bounds_the_chain_where_it_drifts_and_starts_with_no_shift():

@@ -182,7 +182,7 @@ def test_a_moving_drive_replayed_from_start_is_stabilised_as_from_frame_0() -> N
     corner = {p.seq: p.quality.corner_px for p in full.profiles}
     assert [p.seq for p in late.profiles] == list(range(120, 126))
     assert all(p.quality.corner_px == corner[p.seq] for p in late.profiles)
-    assert abs(late.profiles[0].quality.corner_px[0] - 347.4) < 1.0  # not frame 0's (461, 121)
+    assert abs(late.profiles[0].quality.corner_px[0] - 346.0) < 1.0  # not frame 0's (461, 121)
 
 
 def test_the_overlay_shows_the_replayed_frame_with_its_own_homography_and_region(tmp_path: Path) -> None:

@@ -449,7 +449,7 @@ def test_sim_drive_against_its_true_homographies(tmp_path):
     assert len(frames) == 36 and frames[0].shape == (360, 640)
     st, res = run(frames, Ht, H0=d.image_to_ground)
     assert all(r.valid for r in res)
-    err = np.array([errors(r.H, M @ h, rms=True) for r, h in zip(res, Ht)])
+    err = np.array([errors(r.H, reference(r, M, h), rms=True) for r, h in zip(res, Ht)])
     assert np.median(err[:, 0]) < 0.5 and np.percentile(err[:, 0], 95) < 1.5
     assert np.median(err[:, 1]) < 1.0  # cm, RMS over the region within 3 m of the corner
 
@@ -593,10 +593,22 @@ def _decoded(d: drive_format.Drive) -> tuple[list[np.ndarray], list[np.ndarray],
     return frames, Ht, d.image_to_ground @ np.linalg.inv(Ht[0])
 
 
+def recentred(M: np.ndarray) -> np.ndarray:
+    """``M`` (true ground -> the drive's calibrated ground) moved so that the true corner is the origin:
+    the reference of a frame the stabiliser has re-centred on the corner it measured (``quality.frame``)."""
+    g = M @ [0.0, 0.0, 1.0]
+    return np.array([[1.0, 0.0, -g[0] / g[2]], [0.0, 1.0, -g[1] / g[2]], [0.0, 0.0, 1.0]]) @ M
+
+
+def reference(r, M: np.ndarray, h: np.ndarray) -> np.ndarray:
+    """The reference homography of result ``r`` of a frame whose true homography is ``h``."""
+    return (recentred(M) if r.quality.frame else M) @ h
+
+
 def _committed(name: str):
     d = drive_format.load(ROOT / "sim_data" / name / "drive.yaml")
     frames, Ht, M = _decoded(d)
-    return d, frames, [M @ h for h in Ht]
+    return d, frames, [M @ h for h in Ht], [recentred(M) @ h for h in Ht]
 
 
 @pytest.mark.parametrize("name", ["moving_approach", "moving_standing"])
@@ -610,12 +622,13 @@ def test_committed_moving_drive_per_frame_errors(name):
     chain's late frames dominate, to twice theirs (3 px, 2 cm RMS over the region). Without
     tracking (H0 kept) the corner is 10+ px off at the median frame and the ground a metre.
     """
-    d, frames, ref = _committed(name)
+    d, frames, ref, moved = _committed(name)
     corner, ground = [], []
     for start in (0, 7, 14):
         _, res = run(frames[start:], ref[start:], H0=ref[start])
         assert all(r.valid for r in res)
-        err = np.array([errors(r.H, h, rms=True) for r, h in zip(res, ref[start:])])
+        err = np.array([errors(r.H, m if r.quality.frame else h, rms=True)
+                        for r, h, m in zip(res, ref[start:], moved[start:])])
         inview = np.array([0 <= c[0] < frames[0].shape[1] and 0 <= c[1] < frames[0].shape[0]
                            for c in map(corner_px, ref[start:])])
         corner.append(err[inview, 0])
@@ -627,14 +640,15 @@ def test_committed_moving_drive_per_frame_errors(name):
 
 def test_recentring_moves_the_published_frame_onto_the_measured_corner_once():
     """moving_walking_away's calibration (the sim's 2 cm of camera height) puts the true corner 20 cm
-    from the origin: kept, that is 3-4 px at the corner after 3 s and grows as the car nears it. With
-    ``anchor_recentre_m`` the first keyframe's corner measurements move the published frame onto the
-    corner at ~0.5 s, once (``quality.frame`` 0 -> 1); the tracker's own estimate is unchanged."""
+    from the origin: kept (``anchor_recentre_m`` 0), that is 3-4 px at the corner after 3 s and grows
+    as the car nears it. By default the first keyframe's corner measurements move the published frame
+    onto the corner at ~0.5 s, once (``quality.frame`` 0 -> 1); the tracker's own estimate is unchanged.
+    The synthetic scene's corner has no vertical edge: it is not re-centred on."""
     d = drive_format.load(ROOT / "sim_data/moving_walking_away/drive.yaml")
     frames, Ht, _ = _decoded(d)
     frames, Ht = frames[:90], Ht[:90]
-    _, kept = run(frames, Ht, H0=d.image_to_ground)
-    _, moved = run(frames, Ht, StabConfig(anchor_recentre_m=0.03), H0=d.image_to_ground)
+    _, kept = run(frames, Ht, StabConfig(anchor_recentre_m=0.0), H0=d.image_to_ground)
+    _, moved = run(frames, Ht, H0=d.image_to_ground)
     epochs = [r.quality.frame for r in moved]
     first = epochs.index(1)
     assert 5 < first < 30 and epochs == [0] * first + [1] * (len(epochs) - first)
@@ -648,17 +662,21 @@ def test_recentring_moves_the_published_frame_onto_the_measured_corner_once():
     shift /= shift[2, 2]
     assert np.allclose(shift[:2, :2], np.eye(2), atol=1e-9) and np.allclose(shift[2, :2], 0, atol=1e-12)
     assert 0.1 < np.hypot(*shift[:2, 2]) < 0.4  # the calibration's corner offset, ~0.2 m
+    synthetic, truth = drive(40, speed=2.0, vib_deg=0.0)  # its anchor found a "corner" 1.45 m off, 43 deg askew
+    _, res = run(synthetic, truth)
+    assert all(r.quality.frame == 0 for r in res) and np.median([errors(r.H, h)[0] for r, h in zip(res, truth)]) < 0.1
 
 
 def test_committed_drive_black_run_is_flagged_and_recovered():
-    d, frames, ref = _committed("moving_approach")
+    d, frames, ref, moved = _committed("moving_approach")
     f = list(frames[:120])
     f[60:75] = [np.zeros_like(frames[0])] * 15  # half a second blind at 1.5 m/s
     _, res = run(f, ref, H0=d.image_to_ground)
     assert all(r.valid for r in res[:60]) and not any(r.valid for r in res[60:75])
     first = next(i for i, r in enumerate(res[75:]) if r.valid) + 75
     assert first < 75 + FPS and all(r.valid for r in res[first:])
-    assert max(errors(r.H, h)[0] for r, h in zip(res[first:], ref[first:])) < 1.0
+    assert max(errors(r.H, m if r.quality.frame else h)[0]
+               for r, h, m in zip(res[first:], ref[first:], moved[first:])) < 1.0
 
 
 def test_node_says_why_a_frame_was_invalid(moving):

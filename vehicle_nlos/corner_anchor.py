@@ -204,6 +204,32 @@ def jacobian_entries(H: np.ndarray, x: float, y: float) -> tuple[float, float, f
     return (h00 - qx * h20) / w, (h01 - qx * h21) / w, (h10 - qy * h20) / w, (h11 - qy * h21) / w
 
 
+def vertical_direction(H: np.ndarray, pixel: np.ndarray, image_shape: tuple[int, ...]) -> np.ndarray | None:
+    """Unit image direction at ``pixel`` toward the vertical vanishing point of the camera whose ground
+    homography (image -> ground) is ``H``, for square pixels and the principal point at the image's
+    centre; None when ``H`` gives no such camera.
+
+    ``inv(H) = K [r1 r2 t]`` up to scale: with ``K = diag(f, f, 1)`` about the centre, the ground axes
+    ``r1 _|_ r2`` give ``f^2``, their cross product the vertical ``r3``, and ``K r3`` its vanishing point.
+    (On the sim drives this ``f`` is the drive's K to 0.5%.)"""
+    h, w = image_shape[:2]
+    centre = np.array([[1.0, 0.0, -(w - 1) / 2], [0.0, 1.0, -(h - 1) / 2], [0.0, 0.0, 1.0]])
+    G = centre @ np.linalg.inv(H)
+    g1, g2 = G[:, 0], G[:, 1]
+    if g1[2] * g2[2] == 0:
+        return None
+    f2 = -(g1[0] * g2[0] + g1[1] * g2[1]) / (g1[2] * g2[2])
+    if not f2 > 0:
+        return None
+    f = math.sqrt(f2)
+    r3 = np.cross(np.array([g1[0] / f, g1[1] / f, g1[2]]), np.array([g2[0] / f, g2[1] / f, g2[2]]))
+    v = np.array([f * r3[0], f * r3[1], r3[2]])  # the vanishing point about the centre, homogeneous
+    c = np.asarray(pixel, float) - ((w - 1) / 2, (h - 1) / 2)
+    d = v[:2] / v[2] - c if abs(v[2]) > 1e-12 * np.linalg.norm(v) else v[:2]
+    n = float(np.hypot(*d))
+    return d / n if n > 0 else None
+
+
 class AnchorFilter:
     """Where the corner lies on the ground, and the keyframe chain's drift from it (a Kalman filter).
 

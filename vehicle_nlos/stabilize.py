@@ -86,6 +86,21 @@ and by ``tests/test_stabilize.py`` on exact synthetic warps):
   was off: the moving drives then had a near-wall artefact as the car passed the
   corner, which the anchored realisations turned into false alerts on 2 of 16
   moving negative runs; with the fix, 16 of 16 are clean with it.)
+- **The frame moved onto the measured corner** (``anchor_recentre_m``, `_recentre`).
+  The filter's corner, under the drive's calibration, is the calibration's error
+  at the corner: the sim's 2 cm of camera height puts the true corner 11-72 cm
+  from the origin on the committed moving drives (1.8 m on the two vibrating ones,
+  whose calibration caught a pitch), a constant offset on the ground that grows to tens
+  of pixels as the car nears the corner. Once the first keyframe's measurements
+  know it to 3 cm (~0.5 s; 5 of the 8 committed moving drives), the published
+  frame moves onto it, once, and the background starts over (`StabQuality.frame`).
+  Over the 8 drives x 6 start frames (``bench/stabilize.py``, against the truth
+  moved onto the true corner): 0.37 / 1.56 -> 0.30 / 1.19 px, ground 1.48 ->
+  1.35 cm; the corner found is 0.4-2.1 cm from the truth. The end-of-drive false
+  alarm of moving_walking_away at 960x540 through 1 cm texels came from that
+  offset and is gone with it; the committed drives' detection figures are
+  unchanged. A corner whose vertical edge does not point at the camera's vertical
+  vanishing point is not moved onto (the synthetic scene's: 43 deg).
 - **One run is one sample.** A change that moves an estimate by 1e-4 px can move
   a keyframe by a frame, and then the chain is another realisation of the same
   random walk: one drive's p95 varies 2-3x between start frames 0, 7 and 14. The
@@ -178,7 +193,8 @@ import cv2
 import numpy as np
 
 from vehicle_nlos import msgs
-from vehicle_nlos.corner_anchor import AnchorFilter, ground_jacobian, jacobian_entries, measure_corner
+from vehicle_nlos.corner_anchor import (AnchorFilter, ground_jacobian, jacobian_entries, measure_corner,
+                                        vertical_direction)
 from vehicle_nlos.errors import GeometryError, ParameterError
 from vehicle_nlos.geometry import block_for
 from vehicle_nlos.stats import median
@@ -186,6 +202,7 @@ from vehicle_nlos.stats import median
 StabState = msgs.StabState
 
 _METHODS = {"magsac": cv2.USAC_MAGSAC, "ransac": cv2.RANSAC}
+RECENTRE_MAX_VERTICAL_DEG = 5.0  # a corner's vertical edge this far from the camera's vertical: not re-centred on
 
 
 @dataclass(frozen=True, slots=True)
@@ -243,7 +260,7 @@ class StabConfig:
     anchor_noise_px: float = 0.2  # error of one corner measurement (px): edges quantised to the pixel grid
     anchor_bias_px: float = 0.1  # ... and its constant part, which averaging over frames does not remove (px)
     anchor_min_samples: int = 3  # corner measurements a keyframe's frames need before it is corrected
-    anchor_recentre_m: float = 0.0  # the first anchor update knows the corner this well (m): frame moved to it (0: no)
+    anchor_recentre_m: float = 0.03  # the first anchor update knows the corner this well (m): frame moved to it (0: no)
 
     def __post_init__(self) -> None:
         if not 0.1 <= self.scale <= 1.0:
@@ -1018,10 +1035,21 @@ class Stabilizer:
         stays in every homography and grows in pixels as the car nears the corner. Only then: the
         published quality's ``frame`` counts the move and the background starts over (its cells are other
         floor now), which costs nothing while it is warming up anyway and would blind it later. The tracker
-        itself stays in the drive's frame. A parked camera does not measure the corner: it never moves."""
+        itself stays in the drive's frame. A parked camera does not measure the corner: it never moves.
+
+        Only a corner whose measured vertical edge points at the camera's vertical vanishing point (within
+        ``RECENTRE_MAX_VERTICAL_DEG``, `corner_anchor.vertical_direction`): a search that locked onto some
+        other edge would otherwise move the frame by up to the acquisition window. On the sim's moving
+        drives the two agree to 0.01-1.1 deg; test_stabilize's synthetic scene, whose wall has no vertical
+        corner edge, is 43 deg off (its "corner" 1.45 m from the true one)."""
         limit = self.cfg.anchor_recentre_m
         a = self._anchor
         if not limit > 0 or self._epoch or a.updates != 1 or math.sqrt(max(a.P[0, 0], a.P[1, 1])) > limit:
+            return
+        corner = _proj(np.linalg.inv(self._H), a.x[None, :2])[0]
+        up = vertical_direction(self._H, corner, self.shape)
+        if up is None or math.degrees(math.acos(min(1.0, abs(float(up @ self._anchor_vertical))))) > \
+                RECENTRE_MAX_VERTICAL_DEG:
             return
         self._frame = np.array([[1.0, 0.0, -a.x[0]], [0.0, 1.0, -a.x[1]], [0.0, 0.0, 1.0]])
         self._epoch = 1
