@@ -44,9 +44,10 @@ temporary folder first (the committed videos may predate a simulator fix).
 with bench/throughput.py's drives; ~1 min a drive at 960x540, ~2 at 1280x720 the
 first time) and scores it from the same start frames: the default, which tracks
 a frame wider than ``max_width`` (640 px) at half size, against full resolution.
-Measured: 960x540 corner median / p95 0.35 / 1.33 px, ground 0.76 cm (full
-resolution 0.38 / 1.67 px, 1.08 cm); 1280x720 0.33 / 1.24 px, 0.59 cm (full
-0.38 / 1.66 px, 0.72 cm): the targets below are met at both sizes.
+Measured: 960x540 corner median / p95 0.27 / 1.00 px, ground 0.72 cm (full
+resolution 0.31 / 1.27 px, 0.92 cm; before the re-centring on the measured corner 0.35 /
+1.33 px, 0.76 cm); 1280x720, before the re-centring, 0.33 / 1.24 px, 0.59 cm (full 0.38 /
+1.66 px, 0.72 cm): the targets below are met at both sizes.
 
 The committed 640x360 moving drives (summary lines): default 0.30 / 1.19 px, ground 1.35 cm;
 not re-centred on the measured corner (``anchor_recentre_m`` 0; stabilize.py, ``_recentre``) 0.37 /
