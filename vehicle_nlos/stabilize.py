@@ -478,8 +478,7 @@ class Stabilizer:
         self._anchor_vertical = np.array([0.0, -1.0])  # image direction of the vertical edge (last fit)
         self._anchor_signs = (0.0, 0.0)  # grey-level step signs of (wall base, vertical edge), once learnt
         self._anchor_hit = False  # the last measurement found the corner (the next may search its edges at once)
-        self._frame = np.eye(3)  # drive's ground frame -> published corner frame (`_recentre`)
-        self._epoch = 0  # how many times the published frame has moved (StabQuality.frame)
+        self._moved: np.ndarray | None = None  # drive's ground frame -> published frame, once moved (`_recentre`)
         self.frames = 0  # frames seen
         self.tracked = 0  # frames on which the tracker ran (not skipped as STATIC or rejected early)
 
@@ -613,10 +612,7 @@ class Stabilizer:
 
     def _static(self) -> StabResult:
         """The image has not moved since the last tracked frame: keep its homography, skip the work."""
-        q = self._last_quality
-        self._last_quality = msgs.StabQuality(state=StabState.STATIC, features=q.features, inliers=q.inliers,
-                                              inlier_ratio=q.inlier_ratio, reproj_px=q.reproj_px,
-                                              reproj_cm=q.reproj_cm, corner_px=q.corner_px)
+        self._last_quality = dataclasses.replace(self._last_quality, state=StabState.STATIC)
         return self._result(self._H, self._last_quality, True)
 
     # ----------------------------------------------------------------- helpers
@@ -1044,23 +1040,22 @@ class Stabilizer:
         corner edge, is 43 deg off (its "corner" 1.45 m from the true one)."""
         limit = self.cfg.anchor_recentre_m
         a = self._anchor
-        if not limit > 0 or self._epoch or a.updates != 1 or math.sqrt(max(a.P[0, 0], a.P[1, 1])) > limit:
+        if not limit > 0 or self._moved is not None or a.updates != 1 or math.sqrt(max(a.P[0, 0], a.P[1, 1])) > limit:
             return
         corner = _proj(np.linalg.inv(self._H), a.x[None, :2])[0]
         up = vertical_direction(self._H, corner, self.shape)
         if up is None or math.degrees(math.acos(min(1.0, abs(float(up @ self._anchor_vertical))))) > \
                 RECENTRE_MAX_VERTICAL_DEG:
             return
-        self._frame = np.array([[1.0, 0.0, -a.x[0]], [0.0, 1.0, -a.x[1]], [0.0, 0.0, 1.0]])
-        self._epoch = 1
+        self._moved = np.array([[1.0, 0.0, -a.x[0]], [0.0, 1.0, -a.x[1]], [0.0, 0.0, 1.0]])
 
     def _result(self, H: np.ndarray, quality: msgs.StabQuality, valid: bool, reason: str = "") -> StabResult:
-        """The result in the published frame (`_recentre`): ``H`` and the corner pixel moved, the epoch set."""
-        if not self._epoch:
+        """The result in the published frame (`_recentre`): ``H`` and the corner pixel moved, ``frame`` 1."""
+        if self._moved is None:
             return StabResult(H.copy(), quality, valid, reason)
-        out = self._frame @ H
+        out = self._moved @ H
         out /= out[2, 2]
-        q = dataclasses.replace(quality, frame=self._epoch)
+        q = dataclasses.replace(quality, frame=1)
         if valid:
             q.corner_px = self._corner_tuple(out)
         return StabResult(out, q, valid, reason)
