@@ -380,9 +380,10 @@ class PixelMaps:
 
     @classmethod
     def from_parts(cls, arrays: dict[str, np.ndarray], meta: dict[str, object]) -> PixelMaps:
-        """The maps `to_parts` gave ``arrays`` and ``meta`` of (``arrays`` are the maps' own: not copied)."""
-        return cls(inside=arrays["inside"], cell=arrays["cell"].astype(np.intp, copy=False), counts=arrays["counts"],
-                   inv_counts=arrays["inv_counts"], **meta)
+        """The maps `to_parts` gave ``arrays`` and ``meta`` of, copied out of ``arrays`` (views of the tracker
+        process's ring, which the next frames overwrite): one copy each, the cell's cast to intp being its copy."""
+        return cls(inside=arrays["inside"].copy(), cell=arrays["cell"].astype(np.intp), counts=arrays["counts"].copy(),
+                   inv_counts=arrays["inv_counts"].copy(), **meta)
 
 
 @dataclass

@@ -134,9 +134,10 @@ class TexelMaps:
 
     @classmethod
     def from_parts(cls, arrays: dict[str, np.ndarray], meta: dict[str, object]) -> TexelMaps:
-        """The maps `to_parts` gave ``arrays`` and ``meta`` of (``arrays`` are the maps' own: not copied)."""
-        return cls(map_u=arrays["map_u"], map_v=arrays["map_v"], cell=arrays["cell"].astype(np.intp, copy=False),
-                   inv_texels=arrays["inv_texels"], counts=arrays["counts"], **meta)
+        """The maps `to_parts` gave ``arrays`` and ``meta`` of, copied out of ``arrays`` (views of the tracker
+        process's ring, which the next frames overwrite): one copy each, the cell's cast to intp being its copy."""
+        return cls(map_u=arrays["map_u"].copy(), map_v=arrays["map_v"].copy(), cell=arrays["cell"].astype(np.intp),
+                   inv_texels=arrays["inv_texels"].copy(), counts=arrays["counts"].copy(), **meta)
 
 
 @dataclass
@@ -242,7 +243,7 @@ class GroundRaster(GroundSampler):
         else:
             seen = (np.sign(wt) == front) & (u >= 0) & (u <= w - 1) & (v >= 0) & (v <= h - 1)
             idx = np.flatnonzero(seen)
-            u, v, wt, cell = u[idx], v[idx], wt[idx], self._cells[idx]
+            u, v, wt, cell = u.take(idx), v.take(idx), wt.take(idx), self._cells.take(idx)  # take: 2/3 of a[idx]'s time
             texels, inv = self._texels_per_cell(cell)
             box = (u.min(), u.max(), v.min(), v.max()) if idx.size else None
         n = cell.size

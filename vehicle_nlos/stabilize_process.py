@@ -172,10 +172,10 @@ class TrackerProcess:
             self._outstanding.popleft()
         if maps is None:
             return r, None
-        kind, meta, shapes = maps  # the arrays are in the slot: copied out, the slot is the next frame's
+        kind, meta, shapes = maps  # the arrays are in the slot: from_parts copies them out (the next frame's slot)
         v = self._slots[slot]
-        return r, kind.from_parts({name: v[name][:int(np.prod(shape))].reshape(shape).copy()
-                                   for name, shape in shapes.items()}, meta)
+        return r, kind.from_parts({name: v[name][:int(np.prod(shape))].reshape(shape) for name, shape in shapes.items()},
+                                  meta)
 
     def _take(self, timeout_s: float | None) -> object:
         try:
