@@ -14,18 +14,22 @@ drives will be: every scenario of ``sim_data/scenarios`` rendered with its seed 
 sensor noise, floor texture, vibration and clouds; the same motion, people and camera), cached
 with bench/throughput.py's drives (~25 s a drive the first time, two at a time). Measured:
 
-=================  =======  =========  ==========================
-drives             in time  negatives  bearing error median / max
-=================  =======  =========  ==========================
-committed          3/15     10/10      3.8 / 123 deg
-``--reseed 1000``  0/15     10/10      2.9 / 15.6 deg
-``--reseed 2000``  1/15     10/10      4.7 / 19.8 deg
-``--reseed 3000``  1/15     9/10       1.7 / 33.8 deg
-=================  =======  =========  ==========================
+=================  =======  =========  ==========================  =======================
+drives             in time  negatives  bearing error median / max  before: in time, clean
+=================  =======  =========  ==========================  =======================
+committed          4/15     10/10      2.1 / 122 deg               3/15, 10/10
+``--reseed 1000``  0/15     10/10      4.6 / 15.8 deg              0/15, 10/10
+``--reseed 2000``  2/15     9/10       6.3 / 23 deg                1/15, 10/10
+``--reseed 3000``  1/15     10/10      1.0 / 6.6 deg               1/15, 9/10
+``--reseed 4000``  3/15     10/10      4.0 / 12.3 deg              1/15, 10/10
+=================  =======  =========  ==========================  =======================
 
-(Through the stabiliser's default ground texels, ground_raster.py. Bearing errors over 90 deg are
-first alerts after emergence: the committed parked_heavy_compression_approach's 1.7 s after. At
-3000 parked_cheap_camera_empty_seed3113 went to APPROACHING at 7.47 s. Binning pixels instead,
+("Before": with corner_inference's warm-up of 30 frames instead of 5, which delayed the detector's
+own warm-up by 1 s: cornercam.py.) Through the stabiliser's default ground texels, ground_raster.py.
+Bearing errors over 90 deg are first alerts after emergence: the committed
+parked_heavy_compression_approach's 1.7 s after. At 2000 parked_cheap_camera_empty_seed2113 went
+to APPROACHING at 3.13 s, a noise track 1 s after the detector's warm-up (before: its seed3113
+twin at 7.47 s). The texel and binning figures that follow are from before. Binning pixels instead,
 ``--param stabilizer.sample_raster_m:=0``: committed 2/15, 10/10, 2.8 / 9.7 deg; reseeds 1/15,
 0/15, 1/15 in time and 10/10, 10/10, 9/10 clean -- at 3000 moving_vibration_empty's APPROACHING
 at 6.63 s, a weak noise track at 45-48 deg whose rate just passed the 2-sigma test.)

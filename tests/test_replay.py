@@ -13,6 +13,9 @@ import yaml
 from mcap.reader import make_reader
 
 from vehicle_nlos import msgs
+from vehicle_nlos.background import GroundBackground
+from vehicle_nlos.cornercam import CornerInference
+from vehicle_nlos.detect import DetectorConfig
 from vehicle_nlos.can.listen import decode_log
 from vehicle_nlos.cli import main
 from vehicle_nlos.replay import project_share, replay
@@ -36,6 +39,20 @@ def test_span_and_summary(replayed) -> None:
     assert "replayed 60 frames" in text and "x real time" in text and "unavailable" in text
     # the system starts blind: nothing but UNAVAILABLE until it has warmed up, never CLEAR first
     assert result.detections[0].level == msgs.AlertLevel.UNAVAILABLE
+
+
+def test_the_warm_ups_overlap_so_the_system_sees_after_about_two_seconds() -> None:
+    """The background's cells, then a few frames of the inference's noise estimates, then the detector's
+    warm-up, which learns from the inference's profiles while they settle (not after them): UNAVAILABLE
+    (STARTUP) until then, CLEAR from ~2.2 s of a parked drive."""
+    result = replay(DRIVE, duration=2.5)
+    clear = [d.stamp for d in result.detections if d.level == msgs.AlertLevel.CLEAR]
+    assert clear, "no CLEAR in the first 2.5 s: the warm-ups ran one after the other again"
+    start = (GroundBackground().warmup_frames + CornerInference().warmup_frames) / 30 + DetectorConfig().warmup_s
+    assert clear[0] == pytest.approx(start, abs=0.05) and clear[0] < 2.3
+    before = [d for d in result.detections if d.stamp < clear[0]]
+    assert before and all(d.level == msgs.AlertLevel.UNAVAILABLE for d in before)
+    assert msgs.Fault.STARTUP in before[-1].faults
 
 
 def test_outputs_a_person_can_open(replayed) -> None:

@@ -21,7 +21,7 @@ from vehicle_nlos.replay import LAUNCH_FILE, project_share, replay
 from vehicle_nlos.runtime import load_launch
 
 DRIVE = Path(__file__).resolve().parents[1] / "sim_data" / "moving_approach" / "drive.yaml"
-DURATION_S = 3.5  # ~105 frames: past the detector's 1 s warm-up, short enough for CI
+DURATION_S = 3.5  # ~105 frames: past the warm-ups (CLEAR at 2.2 s), short enough for CI
 
 
 def _replay_log(path: Path) -> tuple[bytes, int]:

@@ -51,7 +51,19 @@ Three estimates, each robust to a target:
   average of ``(x / std_model)^2``, clipped at 3 scales so a passing target
   does not inflate it, over ``calibration_time_constant_s``.
 
-Profiles are invalid for the first ``warmup_frames`` while these settle.
+Profiles are invalid for the first ``warmup_frames`` (5), until each estimate
+exists and has left its first frames' transient. Not until they have settled:
+the detector does not decide before its own warm-up (``detector.warmup_s``,
+1.5 s), in which it learns its null scale from these profiles while they go on
+settling, so a longer warm-up here only delays the detector's by as much (they
+ran one after the other). Measured (``bench/detection.py``, 30 frames -> 5):
+committed drives 3/15 -> 4/15 approaches flagged in time, median lead 0.23 ->
+0.40 s, 10/10 negatives clean, mean fraction UNAVAILABLE 0.41 -> 0.33; four
+start times each (``bench/detection_starts.py``) 12/60 -> 16/60 in time,
+40/40 clean; drives rendered with new seeds (``--reseed`` 1000, 2000, 3000,
+4000) 3/60 -> 6/60 in time, 39/40 clean either way (the false APPROACHING moved
+from parked_cheap_camera_empty_seed3113 at 7.47 s to its seed2113 twin at
+3.13 s, 1 s after the detector's warm-up: a noise track).
 
 Two standard deviations. ``std = kappa sqrt(diag(Sigma F Sigma))`` is the
 spread the noise gives the MAP estimate itself; ``posterior_std = kappa
@@ -239,7 +251,7 @@ class CornerInference:
     bin_time_constant_s: float = 10.0  # averaging time of the per-psi-bin noise variance
     bin_prior_frames: float = 30.0  # a bin's variance is shrunk toward the typical bin's with this weight
     calibration_time_constant_s: float = 30.0  # averaging time of each bearing bin's null scale
-    warmup_frames: int = 30  # profiles are invalid until the noise has been watched this long
+    warmup_frames: int = 5  # profiles are invalid until the noise has been watched this long (module doc)
     calibrate: bool = True  # scale std by each bin's measured null scale (off: the model's std as is)
 
     def __post_init__(self) -> None:

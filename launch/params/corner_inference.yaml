@@ -11,7 +11,9 @@ corner_inference:
     bin_time_constant_s: 10.0 # averaging time of the noise of each bearing bin's psi bins (the weights)
     bin_prior_frames: 30.0    # a young bin's noise is shrunk toward the typical bin's with this weight
     calibration_time_constant_s: 30.0  # averaging time of each bearing bin's null scale (x/std)^2
-    warmup_frames: 30         # profiles invalid for the first 30 frames (1 s) while the noise is learnt
+    warmup_frames: 5          # profiles invalid for the first 5 frames, until every noise estimate exists; they
+                              # settle during the detector's own warm-up (warmup_s), which learns from them
+                              # (cornercam.py: 30 frames delayed the detector by 1 s, for fewer in-time alerts)
     gain_tolerance: 0.01      # recompute the gain when the bin weights move by 1% (L1)
     min_pixels: 2000          # fewer usable pixels: invalid profile (the detector says UNAVAILABLE)
     calibrate: true           # scale std by each bin's null scale measured on the data
