@@ -14,10 +14,10 @@ from mcap.reader import make_reader
 
 from vehicle_nlos import msgs
 from vehicle_nlos.background import GroundBackground
-from vehicle_nlos.cornercam import CornerInference
-from vehicle_nlos.detect import DetectorConfig
 from vehicle_nlos.can.listen import decode_log
 from vehicle_nlos.cli import main
+from vehicle_nlos.cornercam import CornerInference
+from vehicle_nlos.detect import DetectorConfig
 from vehicle_nlos.replay import project_share, replay
 
 DRIVE = project_share() / "sim_data/parked_approach/drive.yaml"

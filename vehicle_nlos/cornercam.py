@@ -63,7 +63,9 @@ start times each (``bench/detection_starts.py``) 12/60 -> 16/60 in time,
 40/40 clean; drives rendered with new seeds (``--reseed`` 1000, 2000, 3000,
 4000) 3/60 -> 6/60 in time, 39/40 clean either way (the false APPROACHING moved
 from parked_cheap_camera_empty_seed3113 at 7.47 s to its seed2113 twin at
-3.13 s, 1 s after the detector's warm-up: a noise track).
+3.13 s, 1 s after the detector's warm-up: a noise track); 16 scenarios rendered
+at 960x540 (8 parked, 8 moving), four starts each: 40/40 negative runs clean
+and 8/24 in time either way.
 
 Two standard deviations. ``std = kappa sqrt(diag(Sigma F Sigma))`` is the
 spread the noise gives the MAP estimate itself; ``posterior_std = kappa
