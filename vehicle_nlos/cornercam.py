@@ -65,9 +65,10 @@ start times each (``bench/detection_starts.py``) 12/60 -> 16/60 in time,
 from parked_cheap_camera_empty_seed3113 at 7.47 s to its seed2113 twin at
 3.13 s, 1 s after the detector's warm-up: a noise track); 16 scenarios rendered
 at 960x540 (8 parked, 8 moving), four starts each: 40/40 negative runs clean
-and 8/24 in time either way. The in-time gain is not the earlier start alone,
-and is not understood: 2 frames gave 4/15 and 15/60 as 5 did, but 10 frames
-3/15 and 12/60, as 30 (all 10/10 and 40/40 clean).
+and 8/24 in time either way. Other lengths (committed, starts, ``--reseed
+4000``): 2 frames 4/15, 15/60, 4/15; 10 frames 3/15, 12/60, 3/15; against 5
+frames' 4/15, 16/60, 3/15 and 30 frames' 3/15, 12/60, 1/15 (all clean): the
+shorter, the more in time on the whole, with one run's noise on top.
 
 Two standard deviations. ``std = kappa sqrt(diag(Sigma F Sigma))`` is the
 spread the noise gives the MAP estimate itself; ``posterior_std = kappa
