@@ -71,7 +71,9 @@ the pixels: the bound of 7 mm is for that. On the sim's cameras: 7 mm parked
 at 640x360 (finest footprint 9 mm) and on every moving drive, 6 mm parked at
 960x540. Measured (bench/detection_starts, 4 start runs a drive; committed
 640x360 drives, and ten of their scenarios rendered at 960x540; all before
-corner_inference's warm-up went from 30 frames to 5):
+corner_inference's warm-up went from 30 frames to 5, after which the default
+against binning pixels is 16/60 against 6/60 in time, 40/40 clean both, and
+bench/detection's 4/15 against 1/15):
 
 =====================  ==============  ==============  ================
 texel                  640x360 in      640x360         960x540 in time

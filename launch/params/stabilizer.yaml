@@ -16,8 +16,9 @@ stabilizer:
     # the floor texture and the cells' means jump with it (moving_empty: residual per 2-deg psi group 0.48 -> 0.20
     # grey at 1 cm texels), and every cell, however small, gets a value. The texel is the finest pixel footprint
     # on the region at the first homography (9 mm parked at 640x360, 6 mm at 960x540), at most this: a moving
-    # camera's footprint shrinks as it nears the corner. Against binning pixels (0; measured with corner_inference's
-    # former 30-frame warm-up), bench/detection_starts:
+    # camera's footprint shrinks as it nears the corner. Against binning pixels (0), with corner_inference's 5-frame
+    # warm-up: bench/detection 4/15 in time (1/15), bench/detection_starts 16/60 (6/60), 40/40 clean (40/40).
+    # With its former 30-frame warm-up, bench/detection_starts:
     # 640x360 12/60 runs in time (4/60), 40/40 negatives clean (40/40); ten scenarios rendered at 960x540 8/16
     # (6/16), 24/24 (24/24); bench/detection 3/15 (2/15), 10/10 (10/10), bearing error median 3.8 deg (2.8);
     # --reseed 1000/2000/3000 2/45 (2/45), 29/30 (29/30). At most 1 cm instead: 960x540 22/24 clean
