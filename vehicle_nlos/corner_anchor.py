@@ -10,8 +10,10 @@ its pixel can be *measured* on every frame, and that measurement does not drift:
 - the **wall base**, the image of the ground line ``X = 0, Y < 0`` (its
   direction comes from the current homography), and
 - the **vertical edge** above the corner (its direction is the camera's
-  vertical vanishing direction, which the homography does not give: it is
-  measured, and each fit starts the next search),
+  vertical vanishing direction, which the homography gives only for an assumed
+  camera, square pixels about the image centre (`vertical_direction`, which
+  `stabilize` uses to check a measured corner): it is measured, and each fit
+  starts the next search),
 
 are each located by the strongest grey-level step of the expected sign along
 normals at 1-px steps (``search_px`` either side of the prediction, sub-pixel
