@@ -58,8 +58,7 @@ class Background(Node):
         if msg.rho_range is not None and msg.rho_range != (self.logic.rho_min, self.logic.rho_max):
             self.log.info("observation region of the patches: rho %.2f..%.2f m", *msg.rho_range)
             self.logic = dataclasses.replace(self.logic, rho_min=msg.rho_range[0], rho_max=msg.rho_range[1])
-        n_pixels = None if msg.counts is None else msg.n_pixels  # no counts: a pixel per mask cell
-        r = self.logic.update(msg.values, msg.mask, msg.counts, msg.stamp, n_pixels, msg.quality.frame)
+        r = self.logic.update(msg.values, msg.mask, msg.counts, msg.stamp, msg.counted_pixels, msg.quality.frame)
         if r.reset:
             self.log.info("t=%.3f %s", msg.stamp, r.reason)
         self.rewarming = (self.rewarming or r.reset) and not r.valid

@@ -83,8 +83,22 @@ class StabQuality:
     frame: int = 0  # the corner frame's epoch: it changes when the stabiliser moves the frame (cells are other floor)
 
 
+class _CellWeights:
+    """What the messages over the ground grid, whose cells may carry weights (``counts``), share."""
+
+    __slots__ = ()
+    counts: np.ndarray | None
+    n_pixels: int
+
+    @property
+    def counted_pixels(self) -> int | None:
+        """``n_pixels`` where the cells carry ``counts``; None without them: a pixel per mask cell, which the
+        receiver counts (such a message's ``n_pixels`` is usually left at 0)."""
+        return None if self.counts is None else self.n_pixels
+
+
 @dataclass(slots=True, kw_only=True)
-class GroundPatch(Message):
+class GroundPatch(_CellWeights, Message):
     """The observation region of one frame resampled into ground coordinates.
 
     ``values`` is a float32 array over the cells of a fixed ground grid in the
@@ -107,7 +121,7 @@ class GroundPatch(Message):
 
 
 @dataclass(slots=True, kw_only=True)
-class Residual(Message):
+class Residual(_CellWeights, Message):
     """Frame minus background over the ground grid; only ``mask`` cells are usable."""
 
     values: np.ndarray
