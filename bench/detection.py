@@ -29,10 +29,9 @@ own warm-up by 1 s: cornercam.py.) Through the stabiliser's default ground texel
 Bearing errors over 90 deg are first alerts after emergence: the committed
 parked_heavy_compression_approach's 1.7 s after. At 2000 parked_cheap_camera_empty_seed2113 went
 to APPROACHING at 3.13 s, a noise track 1 s after the detector's warm-up (before: its seed3113
-twin at 7.47 s). The texel and binning figures that follow are from before. Binning pixels instead,
-``--param stabilizer.sample_raster_m:=0``: committed 2/15, 10/10, 2.8 / 9.7 deg; reseeds 1/15,
-0/15, 1/15 in time and 10/10, 10/10, 9/10 clean -- at 3000 moving_vibration_empty's APPROACHING
-at 6.63 s, a weak noise track at 45-48 deg whose rate just passed the 2-sigma test.)
+twin at 7.47 s). Binning pixels instead, ``--param stabilizer.sample_raster_m:=0``: committed 1/15,
+10/10, 2.6 / 10.2 deg; reseeds 1000/2000/3000 0/15, 2/15, 2/15 in time and 10/10 clean each
+(ground_raster.py's table).)
 
 Before the detector left out lobes that peak at the wall (detect.py, step 5), two held-out drives
 went to APPROACHING on a darker blob near the wall sweeping toward 0: moving_standing_seed2122 (a

@@ -24,9 +24,10 @@ Measured on the committed drives, the temporal std of the background residual
 spread 1.40 grey binning pixels, 0.15 through texels.) It is the stabiliser's
 default (texels from the pixel footprint, at most ``sample_raster_m`` = 7 mm;
 0 bins pixels). End to end, against binning pixels, it flags more approaches in
-time (committed drives 3/15 against 2/15; 12/60 start runs against 4/60; at
-960x540 8/16 against 6/16) with as many negatives clean (Texel size, below),
-at a bearing error at the first alert of 3.8 deg median against 2.8. Part of
+time (committed drives 4/15 against 1/15; 16/60 start runs against 6/60; at
+960x540 8/24 both) with as many negatives clean or more (40/40 both at
+640x360, 40/40 against 38/40 at 960x540; Texel size, below), at a bearing error
+at the first alert of 2.1 deg median against 2.6. Part of
 it is on parked drives, where nothing slides: near the corner the cells are
 smaller than a pixel and binning leaves most of them empty, while every texel
 gives its cell a value.
@@ -69,27 +70,28 @@ add nothing a pixel does not have. A moving camera's footprint shrinks as it
 nears the corner, so a texel fixed at its far first view ends up coarser than
 the pixels: the bound of 7 mm is for that. On the sim's cameras: 7 mm parked
 at 640x360 (finest footprint 9 mm) and on every moving drive, 6 mm parked at
-960x540. Measured (bench/detection_starts, 4 start runs a drive; committed
-640x360 drives, and ten of their scenarios rendered at 960x540; all before
-corner_inference's warm-up went from 30 frames to 5, after which the default
-against binning pixels is 16/60 against 6/60 in time, 40/40 clean both, and
-bench/detection's 4/15 against 1/15):
+960x540. Measured (bench/detection_starts, 4 start runs a drive: the committed
+640x360 drives, and 16 of their scenarios rendered at 960x540 (the 8 moving
+ones and 8 parked: approach, two_people and six negatives); with
+corner_inference's 5-frame warm-up):
 
 =====================  ==============  ==============  ================
 texel                  640x360 in      640x360         960x540 in time
                        time / clean    reseeds         / clean
 =====================  ==============  ==============  ================
-binning pixels         4/60, 40/40     2/45, 29/30     6/16, 24/24
-fixed 1 cm             12/60, 39/40    5/45, 30/30     4/16, 22/24
-footprint, at most 1cm 12/60, 39/40    3/45, 30/30     8/16, 22/24
-footprint, at most 7mm 12/60, 40/40    2/45, 29/30     8/16, 24/24
+binning pixels         6/60, 40/40     4/45, 30/30     8/24, 38/40
+footprint, at most 1cm 13/60, 40/40    7/45, 30/30     8/24, 36/40
+footprint, at most 7mm 16/60, 40/40    3/45, 29/30     8/24, 40/40
 =====================  ==============  ==============  ================
 
 (Reseeds: `bench/detection.py --reseed 1000/2000/3000`, one run each. The
-false alarms: at 1 cm moving_walking_away in the last 0.2 s of the drive, as
-the car passes the corner, once at 640x360 and twice at 960x540; with 7 mm
-texels parked_cheap_camera_empty_seed3113 at 7.47 s; binning pixels
-moving_vibration_empty_seed3123, a noise track.)
+false alarms: at 1 cm moving_walking_away at 960x540 from 6.7-6.9 s in all four
+runs, as the car passes the corner; with 7 mm texels
+parked_cheap_camera_empty_seed2113 at 3.13 s, a noise track; binning pixels
+parked_cheap_camera_empty at 960x540 at 4.57 s in two runs. bench/detection's
+committed drives: 4/15 in time through 7 mm texels, 1/15 binning pixels. A
+fixed 1 cm texel, measured with the old 30-frame warm-up only, was no better
+than the footprint at most 1 cm.)
 
 Cost: for a new ``H`` (`compute_maps`, which the stabiliser's tracker process
 runs, as it runs `GroundSampler.compute_maps`) the texels' pixel positions,

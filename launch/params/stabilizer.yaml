@@ -17,12 +17,10 @@ stabilizer:
     # grey at 1 cm texels), and every cell, however small, gets a value. The texel is the finest pixel footprint
     # on the region at the first homography (9 mm parked at 640x360, 6 mm at 960x540), at most this: a moving
     # camera's footprint shrinks as it nears the corner. Against binning pixels (0), with corner_inference's 5-frame
-    # warm-up: bench/detection 4/15 in time (1/15), bench/detection_starts 16/60 (6/60), 40/40 clean (40/40).
-    # With its former 30-frame warm-up, bench/detection_starts:
-    # 640x360 12/60 runs in time (4/60), 40/40 negatives clean (40/40); ten scenarios rendered at 960x540 8/16
-    # (6/16), 24/24 (24/24); bench/detection 3/15 (2/15), 10/10 (10/10), bearing error median 3.8 deg (2.8);
-    # --reseed 1000/2000/3000 2/45 (2/45), 29/30 (29/30). At most 1 cm instead: 960x540 22/24 clean
-    # (moving_walking_away, as the car passes the corner). Cost: a new homography's texels are placed in the
+    # warm-up: bench/detection 4/15 in time (1/15), bearing error median 2.1 deg (2.6); bench/detection_starts
+    # 16/60 (6/60), 40/40 clean (40/40); 16 scenarios rendered at 960x540 8/24 (8/24), 40/40 (38/40);
+    # --reseed 1000/2000/3000 3/45 (4/45), 29/30 (30/30). At most 1 cm instead: 13/60, 7/45, and 960x540
+    # 36/40 clean (moving_walking_away, as the car passes the corner). Cost: a new homography's texels are placed in the
     # tracker process (~1.5 ms for the 140k texels of 7 mm, ~3 ms for the 185k of a 1280x720 camera's 6 mm);
     # bench/throughput's 960x540 replay runs at about the rate of binning pixels or of 1 cm texels (interleaved
     # runs, a slow phase of the machine: 95 / 100 frames/s against 96 / 103 and 90 / 109)
