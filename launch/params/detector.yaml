@@ -12,6 +12,9 @@ detector:
     exit_ratio: 0.75            # hysteresis: a detection is held while max|z| > 0.75 * entry threshold
     null_time_constant_s: 5.0   # running calibration of the null scale
     integration_s: 0.33         # Kalman random-walk time constant per bearing bin (thesis A.2)
+                                # (0.1: committed 5/15 in time, reseeds 1000-4000 10/60 and 40/40 clean, but at
+                                # 960x540 moving_walking_away APPROACHING as the car passes the corner, 36/40;
+                                # 0.15 / 0.2: 4/15 / 3/15; this: 4/15, 6/60, 39/40, 40/40)
     match_guard_deg: 6.0        # matched filter (floor-brightness step across each bearing): target half-width;
                                 # a lobe peaking this close to the wall measures a level, not a step: no track
     match_window_deg: 24.0      # ... and the width of the averages taken on either side of it
