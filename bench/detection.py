@@ -17,21 +17,21 @@ with bench/throughput.py's drives (~25 s a drive the first time, two at a time).
 =================  =======  =========  ==========================  =======================
 drives             in time  negatives  bearing error median / max  before: in time, clean
 =================  =======  =========  ==========================  =======================
-committed          4/15     10/10      2.1 / 122 deg               3/15, 10/10
+committed          5/15     10/10      2.5 / 122 deg               4/15, 10/10
 ``--reseed 1000``  0/15     10/10      4.6 / 15.8 deg              0/15, 10/10
-``--reseed 2000``  2/15     9/10       6.3 / 23 deg                1/15, 10/10
-``--reseed 3000``  1/15     10/10      1.0 / 6.6 deg               1/15, 9/10
-``--reseed 4000``  3/15     10/10      4.0 / 12.3 deg              1/15, 10/10
+``--reseed 2000``  2/15     9/10       6.7 / 16.8 deg              2/15, 9/10
+``--reseed 3000``  6/15     10/10      1.1 / 9.7 deg               1/15, 10/10
+``--reseed 4000``  3/15     10/10      3.9 / 12.3 deg              3/15, 10/10
 =================  =======  =========  ==========================  =======================
 
-("Before": with corner_inference's warm-up of 30 frames instead of 5, which delayed the detector's
-own warm-up by 1 s: cornercam.py.) Through the stabiliser's default ground texels, ground_raster.py.
-Bearing errors over 90 deg are first alerts after emergence: the committed
-parked_heavy_compression_approach's 1.7 s after. At 2000 parked_cheap_camera_empty_seed2113 went
-to APPROACHING at 3.13 s, a noise track 1 s after the detector's warm-up (before: its seed3113
-twin at 7.47 s). Binning pixels instead, ``--param stabilizer.sample_raster_m:=0``: committed 1/15,
-10/10, 2.6 / 10.2 deg; reseeds 1000/2000/3000 0/15, 2/15, 2/15 in time and 10/10 clean each
-(ground_raster.py's table).)
+("Before": with ``detector.rate_sigma`` 2 instead of 1.5, detect.py; before that, corner_inference's
+warm-up of 30 frames instead of 5 had given 3/15, 0/15, 1/15, 1/15, 1/15 in time.)
+Through the stabiliser's default ground texels, ground_raster.py. Bearing errors over 90 deg are
+first alerts after emergence: the committed parked_heavy_compression_approach's 1.7 s after. At 2000
+parked_cheap_camera_empty_seed2113 went to APPROACHING at 3.13 s, a noise track 1 s after the
+detector's warm-up (before: its seed3113 twin at 7.47 s). Binning pixels instead (with rate_sigma
+2), ``--param stabilizer.sample_raster_m:=0``: committed 1/15, 10/10, 2.6 / 10.2 deg; reseeds
+1000/2000/3000 0/15, 2/15, 2/15 in time and 10/10 clean each (ground_raster.py's table).)
 
 Before the detector left out lobes that peak at the wall (detect.py, step 5), two held-out drives
 went to APPROACHING on a darker blob near the wall sweeping toward 0: moving_standing_seed2122 (a

@@ -191,9 +191,10 @@ def approach_episodes(dets) -> int:
 
 def test_noise_alone_is_rarely_taken_for_an_approach():
     """Ten 80-s runs of the over-confident correlated noise above: a noise track that happens to
-    drift toward the corner fast enough is an APPROACHING episode. Measured over twenty runs: 5
-    episodes in 27 min. Feeding the track the wide filter's peaks instead of the localised
-    bearings also gave 5, and ``rate_sigma`` 1.5 instead of 2 gives 5 here (3 at 2). Switching
+    drift toward the corner fast enough is an APPROACHING episode. Measured over twenty runs: 4
+    episodes in 27 min with ``rate_sigma`` 1.5, the default (3 of them here), 2 with 2 (2 here).
+    Earlier, before the detector's later changes: feeding the track the wide filter's peaks
+    instead of the localised bearings gave 5 in 27 min, as the default did then. Switching
     a track that missed a frame to the strongest candidate gave 5 (3 here); keeping two tracks
     and declaring on either gave 10 (6 here); ``min_track_s`` 0.4 instead of 0.3 gives 3 (3 here)."""
     episodes = [approach_episodes(run(make_profiles(None, 2400, seed=seed))) for seed in range(10)]

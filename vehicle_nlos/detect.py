@@ -110,7 +110,13 @@ thesis eq. A.16: ~1/d^2 to 1/d^4 overall). Hence ``APPROACHING`` requires, on
 the tracked target:
 
 * a bearing rate below ``-approach_rate_dps`` and significant: rate / se <
-  ``-rate_sigma`` (the sweep toward the corner edge), and possible for a walker:
+  ``-rate_sigma`` (the sweep toward the corner edge; 1.5: at 2 the approaches
+  flagged in time were 4/15 committed, 16/60 start runs and 6/60 reseeded
+  drives against 5/15, 20/60 and 11/60, with the same negatives clean, and
+  offline over the 125 committed and reseeded drives every extra one is at the
+  person's bearing, within 15 deg; the price is on the synthetic over-confident
+  noise of tests/test_detect.py, 4 approach episodes in 27 min against 2), and
+  possible for a walker:
   along the street ``tan b = -X / Y`` falls linearly at ``v / Y``, so the
   track's tan-space slope (fitted) must not exceed ``max_tan_rate_per_s`` (2/s:
   1.4 m/s at 0.7 m from the wall, 2 m/s at 1 m); a noise blob sliding across
@@ -209,7 +215,7 @@ class DetectorConfig:
     trend_window_s: float = 0.8  # window of the bearing-rate and amplitude-trend fits
     min_track_s: float = 0.4  # track age before APPROACHING may be declared
     approach_rate_dps: float = 4.0  # bearing must fall faster than this (deg/s)
-    rate_sigma: float = 2.0  # ... and significantly: rate / se < -rate_sigma
+    rate_sigma: float = 1.5  # ... and significantly: rate / se < -rate_sigma
     max_tan_rate_per_s: float = 2.0  # ... but no faster than a walker can: |d tan(b)/dt| = v / Y <= this (1/s)
     min_growth_per_s: float = 0.0  # amplitude trend d(ln A)/dt must not be significantly below this (1/s)
     growth_sigma: float = 1.0  # ... i.e. d(ln A)/dt > min_growth_per_s - growth_sigma * se

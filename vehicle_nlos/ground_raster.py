@@ -73,7 +73,7 @@ at 640x360 (finest footprint 9 mm) and on every moving drive, 6 mm parked at
 960x540. Measured (bench/detection_starts, 4 start runs a drive: the committed
 640x360 drives, and 16 of their scenarios rendered at 960x540 (the 8 moving
 ones and 8 parked: approach, two_people and six negatives); with
-corner_inference's 5-frame warm-up):
+corner_inference's 5-frame warm-up and ``detector.rate_sigma`` 2, before 1.5):
 
 =====================  ==============  ==============  ================
 texel                  640x360 in      640x360         960x540 in time

@@ -16,8 +16,9 @@ stabilizer:
     # the floor texture and the cells' means jump with it (moving_empty: residual per 2-deg psi group 0.48 -> 0.20
     # grey at 1 cm texels), and every cell, however small, gets a value. The texel is the finest pixel footprint
     # on the region at the first homography (9 mm parked at 640x360, 6 mm at 960x540), at most this: a moving
-    # camera's footprint shrinks as it nears the corner. Against binning pixels (0), with corner_inference's 5-frame
-    # warm-up: bench/detection 4/15 in time (1/15), bearing error median 2.1 deg (2.6); bench/detection_starts
+    # camera's footprint shrinks as it nears the corner. Against binning pixels (0), with corner_inference's
+    # 5-frame warm-up and detector.rate_sigma 2: bench/detection 4/15 in time (1/15), bearing error median 2.1 deg
+    # (2.6); bench/detection_starts
     # 16/60 (6/60), 40/40 clean (40/40); 16 scenarios rendered at 960x540 8/24 (8/24), 40/40 (38/40);
     # --reseed 1000/2000/3000 3/45 (4/45), 29/30 (30/30). At most 1 cm instead: 13/60, 7/45, and 960x540
     # 36/40 clean (moving_walking_away, as the car passes the corner). Cost: a new homography's texels are placed in the
