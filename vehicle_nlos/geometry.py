@@ -431,7 +431,7 @@ class GroundSampler:
     _u: np.ndarray = field(init=False, repr=False)  # float32 column coordinates 0..w-1
     _v: np.ndarray = field(init=False, repr=False)  # float32 row coordinates 0..h-1, as a column
     _scratch: dict[str, np.ndarray] = field(init=False, default_factory=dict, repr=False)
-    _inv_table: np.ndarray = field(init=False, default_factory=lambda: np.zeros(1, np.float32), repr=False)
+    _inv_tables: dict[type, np.ndarray] = field(init=False, default_factory=dict, repr=False)  # `_inverse_counts`
 
     def __post_init__(self) -> None:
         self.image_shape = tuple(int(s) for s in self.image_shape[:2])
@@ -548,13 +548,15 @@ class GroundSampler:
         Yi = Y[inside]
         return box, inside, X[inside], np.negative(Yi, out=Yi), r2[inside]
 
-    def _inverse_counts(self, counts: np.ndarray) -> np.ndarray:
-        """float32 ``1 / counts`` (0 where a count is 0), looked up in a table of ``float32(1.0 / k)``."""
+    def _inverse_counts(self, counts: np.ndarray, dtype: type = np.float32) -> np.ndarray:
+        """``1 / counts`` in ``dtype`` (0 where a count is 0), looked up in a table of ``dtype(1.0 / k)``: a third
+        of the time of the division and the select."""
         top = int(counts.max(initial=0))
-        if top >= self._inv_table.size:
-            k = np.arange(max(top + 1, 2 * self._inv_table.size))
-            self._inv_table = (1.0 / np.maximum(k, 1)).astype(np.float32) * (k > 0)
-        return self._inv_table[counts]
+        table = self._inv_tables.get(dtype)
+        if table is None or top >= table.size:
+            k = np.arange(max(top + 1, 2 * (1 if table is None else table.size)))
+            table = self._inv_tables[dtype] = (1.0 / np.maximum(k, 1)).astype(dtype) * (k > 0)
+        return table[counts]
 
     def compute_maps(self, H: np.ndarray) -> PixelMaps:
         """The pixel-to-cell maps of homography ``H`` (what a new ``H`` costs `sample`), not cached."""

@@ -159,7 +159,6 @@ class GroundRaster(GroundSampler):
     _cells: np.ndarray = field(init=False, repr=False)  # (T,) intp cell of each texel
     _all: tuple[np.ndarray, np.ndarray] = field(init=False, repr=False)  # texels per cell and 1 / that, all in view
     _texels: TexelMaps | None = field(init=False, default=None, repr=False)
-    _inverse: np.ndarray = field(init=False, default_factory=lambda: np.zeros(1), repr=False)  # 1 / k, 1 / 0 = 0
 
     def __post_init__(self) -> None:
         lo, hi = TEXEL_RANGE_M
@@ -276,9 +275,6 @@ class GroundRaster(GroundSampler):
                        cell=cell, inv_texels=inv, counts=counts, n_pixels=int(round(float(covered.sum()))))
 
     def _texels_per_cell(self, cell: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Texels per cell (flat) of the texels in ``cell``, and 1 / that (0 where none), looked up in a
-        table of ``1.0 / k`` (a third of the time of the division and the select)."""
+        """Texels per cell (flat) of the texels in ``cell``, and float64 1 / that (0 where none)."""
         texels = np.bincount(cell, minlength=self.grid.n_psi * self.grid.n_rho)
-        if texels.size and texels.max() >= self._inverse.size:  # the region's own cells have the most texels
-            self._inverse = np.concatenate(([0.0], 1.0 / np.arange(1, texels.max() + 1)))
-        return texels, self._inverse[texels]
+        return texels, self._inverse_counts(texels, np.float64)
