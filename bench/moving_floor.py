@@ -49,7 +49,7 @@ those of sim_data/, bit for bit):
   level drifts as the car approaches (per ground cell 0.87 grey/s median over
   3-6 s, against 0.20 parked) and the 2 s background lags it; blurring the
   image makes the drift larger, not smaller.
-- Tried against it, with this bench's twins, neither kept:
+- Tried against it, with this bench's twins, none kept:
   - a per-cell drift rate in the background (a local linear trend, Holt's
     method) with a time constant of 0.5-4 s: the twins' null goes 0.27 ->
     0.23-0.27 (moving_approach), 0.27 -> 0.16-0.23 (slow_approach_bright),
@@ -60,7 +60,12 @@ those of sim_data/, bit for bit):
     on moving_approach and its oracle at -0.5 s rises 2.2 -> 2.8 / 3.6, but
     not on the other two drives scored (0.4-0.8), and on the committed drives
     1 s flags 4/15 in time against 5/15 (bench/detection.py: the parked
-    drives lose signal).
+    drives lose signal); 1.5 s 5/15, median lead 0.50 s (0.52), bearing error
+    at the first alert 4.7 deg median (2.5);
+  - each cell's weight divided by its own excess residual variance (a 2 s
+    average of n r^2 over its median across cells, at least 1): the twins'
+    null 0.27 / 0.12 / 0.27 -> 0.33 / 0.09 / 0.19, and on the committed drives
+    3/15 in time against 5/15, still no moving drive.
 
     python bench/moving_floor.py [--drives moving_approach ...] [--skip-mechanism]
 """
