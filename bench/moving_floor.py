@@ -34,7 +34,11 @@ those of sim_data/, bit for bit):
   moving_vibration_approach 1.2, moving_fast_approach 0.6 (3 m/s from 21 m:
   the region is small and far until late), moving_slow_approach_bright 2.8.
   Even with nothing left of the floor, only moving_approach would be in reach
-  0.5 s before emergence.
+  0.5 s before emergence. (moving_fast_approach's frame stays 71 cm from the
+  corner: its first keyframe never knows the corner to ``anchor_recentre_m``.
+  Through the true homographies, i.e. centred on the corner, its person alone
+  is 1.0-1.9, so the offset is not what keeps it out of reach; measured
+  separately.)
 - The oracle over the twin's null at -0.5 s: 2.2, 1.0, 4.0 and 0.7. The floor's
   residual at the person's bearing is as large as the person's signal, of
   either sign: moving_fast_approach's 4.0 is the floor, the person there is 0.6.
