@@ -69,7 +69,13 @@ those of sim_data/, bit for bit):
   - each cell's weight divided by its own excess residual variance (a 2 s
     average of n r^2 over its median across cells, at least 1): the twins'
     null 0.27 / 0.12 / 0.27 -> 0.33 / 0.09 / 0.19, and on the committed drives
-    3/15 in time against 5/15, still no moving drive.
+    3/15 in time against 5/15, still no moving drive;
+  - the residual winsorised at 3 robust sigmas per frame (the moving twin's
+    residuals are heavy-tailed: 5.6% beyond 3 robust sigmas, 1.5% parked):
+    the twins' null 0.31 / 0.14 / 0.26, and on the committed drives 5/15 in
+    time, median lead 0.53 s, a different set; with new seeds (--reseed
+    1000-4000) 12/60 against 11/60, the extra one a noise track 23 deg from
+    the person.
 
     python bench/moving_floor.py [--drives moving_approach ...] [--skip-mechanism]
 """

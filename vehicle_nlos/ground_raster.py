@@ -97,7 +97,12 @@ Cost: for a new ``H`` (`compute_maps`, which the stabiliser's tracker process
 runs, as it runs `GroundSampler.compute_maps`) the texels' pixel positions,
 their validity and the counts; per frame (`sample`) one remap of the texels and
 one weighted ``bincount``. A repeated ``H`` (a parked camera) reuses the first
-part.
+part. One ``cv2.warpPerspective`` of the whole texel square instead of the maps
+and the remap (the view's edge as per-row bounds on the square) gives nearly the
+same cells (a frame's largest difference 0.005 grey in the median, up to 3 grey
+in a few cells at the view's edge), but on one OpenCV thread it is slower: at
+1280x720, 5.7 against 3.9 ms for a new ``H``. The warp costs as much as the
+remap of the same texels, and the weights and the in-view test remain.
 """
 
 from __future__ import annotations
