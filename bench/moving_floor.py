@@ -77,7 +77,7 @@ those of sim_data/, bit for bit):
     1000-4000) 12/60 against 11/60, the extra one a noise track 23 deg from
     the person.
 
-    python bench/moving_floor.py [--drives moving_approach ...] [--skip-mechanism]
+    python bench/moving_floor.py [--drives moving_approach ...] [--skip-mechanism] [--size 960x540]
 """
 
 from __future__ import annotations
@@ -110,6 +110,14 @@ TEXEL_M = 0.007  # the stabiliser's default sample_raster_m
 FLAT_FLOOR = {"contrast": 0.0, "grain": 0.0, "joint_spacing": 0.0}
 
 
+def scenario(name: str, size: tuple[int, int] | None) -> Scenario:
+    """The committed scenario ``name``, its camera at ``size`` (W, H) if given."""
+    sc = load_scenario(ROOT / "sim_data/scenarios" / f"{name}.yaml")
+    if size:
+        sc = dataclasses.replace(sc, camera=dataclasses.replace(sc.camera, width=size[0], height=size[1]))
+    return sc
+
+
 def variant(sc: Scenario, tag: str, *, people: bool = True, flat: bool = False) -> Path:
     """``sc`` (optionally without people, on an untextured floor) rendered into the bench cache."""
     scene = sc.scene if people else dataclasses.replace(sc.scene, people=())
@@ -117,7 +125,8 @@ def variant(sc: Scenario, tag: str, *, people: bool = True, flat: bool = False) 
         floor = dataclasses.replace(scene.floor, sidewalk_albedo=scene.floor.albedo, **FLAT_FLOOR)
         scene = dataclasses.replace(scene, floor=floor)
     sc = dataclasses.replace(sc, name=f"{sc.name}_{tag}", scene=scene, expect=sc.expect if people else "negative")
-    key = hashlib.sha256(sc.source.read_bytes() + f"moving_floor {tag} v1".encode()).hexdigest()[:10]
+    size = f"{sc.camera.width}x{sc.camera.height}"
+    key = hashlib.sha256(sc.source.read_bytes() + f"moving_floor {tag} {size} v1".encode()).hexdigest()[:10]
     return rendered(sc, cache_dir() / f"{sc.name}_{key}")
 
 
@@ -200,18 +209,21 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--drives", nargs="+", default=list(DRIVES), help="moving approach scenarios")
     ap.add_argument("--skip-mechanism", action="store_true", help="only the twins' oracle, not the true-H runs")
+    ap.add_argument("--size", metavar="WxH", help="render every drive at this size (default: the scenarios')")
     args = ap.parse_args()
-    _, b, x, v = profiles(ROOT / "sim_data/parked_empty/drive.yaml")
+    size = tuple(int(v) for v in args.size.split("x")) if args.size else None
+    empty = variant(scenario("parked_empty", size), "sized") if size else ROOT / "sim_data/parked_empty/drive.yaml"
+    _, b, x, v = profiles(empty)
     parked_null = null_spread(step_statistic(x[v], b))
     windows = "/".join(map(str, WINDOWS))
     print(f"per lead before emergence and window ({windows} frames): oracle over the twin's null / the person alone "
           "over the renders' noise (a searching detector needs ~4)")
-    scenarios = {name: load_scenario(ROOT / "sim_data/scenarios" / f"{name}.yaml") for name in args.drives}
+    scenarios = {name: scenario(name, size) for name in args.drives}
     for name, sc in scenarios.items():
         report(name, variant(sc, "approach"), variant(sc, "twin", people=False), parked_null)
     if args.skip_mechanism:
         return
-    sc = scenarios.get("moving_approach") or load_scenario(ROOT / "sim_data/scenarios/moving_approach.yaml")
+    sc = scenarios.get("moving_approach") or scenario("moving_approach", size)
     twin, flat = variant(sc, "twin", people=False), variant(sc, "flat_twin", people=False, flat=True)
     print(f"\n{sc.name}'s twin through its TRUE homographies, null of D (parked_empty through the graph "
           f"{parked_null:.3f}):")
