@@ -44,15 +44,17 @@ temporary folder first (the committed videos may predate a simulator fix).
 with bench/throughput.py's drives; ~1 min a drive at 960x540, ~2 at 1280x720 the
 first time) and scores it from the same start frames: the default, which tracks
 a frame wider than ``max_width`` (640 px) at half size, against full resolution.
-Measured: 960x540 corner median / p95 0.27 / 1.00 px, ground 0.72 cm (full
+Measured: 960x540 corner median / p95 0.23 / 0.82 px, ground 0.68 cm (re-centred on the
+first keyframe only, before 2026-12-18: 0.27 / 1.00 px, 0.72 cm; full
 resolution 0.31 / 1.27 px, 0.92 cm; before the re-centring on the measured corner 0.35 /
 1.33 px, 0.76 cm); 1280x720, before the re-centring, 0.33 / 1.24 px, 0.59 cm (full 0.38 /
 1.66 px, 0.72 cm): the targets below are met at both sizes.
 
-The committed 640x360 moving drives (summary lines): default 0.30 / 1.19 px, ground 1.35 cm;
+The committed 640x360 moving drives (summary lines): default 0.25 / 0.97 px, ground 1.25 cm;
 not re-centred on the measured corner (``anchor_recentre_m`` 0; stabilize.py, ``_recentre``) 0.37 /
 1.56 px, 1.48 cm -- the first keyframe's corner fixes the calibration's offset on 5 of the 8
-(moving_approach p95 3.39 -> 0.42 px); the other 3 never measure it to 3 cm and are the same.
+(moving_approach p95 3.39 -> 0.42 px); the other 3 start far away and measure it to 3 cm only at
+2.0-3.0 s (re-centred on the first keyframe only: 0.30 / 1.19 px, 1.35 cm).
 """
 
 from __future__ import annotations

@@ -95,8 +95,8 @@ _TRACKING = {
     "anchor_noise_px": ("anchor filter: error of one corner measurement (px)", 1e-6, 10.0),
     "anchor_bias_px": ("anchor filter: part of that error averaging does not remove (px)", 0.0, 10.0),
     "anchor_min_samples": ("corner measurements a keyframe needs before it is re-anchored", 1, 1000),
-    "anchor_recentre_m": ("a moving car's first corner measurements put the corner to this std (m): the published "
-                          "frame moves onto it, once, and the background starts over (0: never)", 0.0, 1.0),
+    "anchor_recentre_m": ("the corner measured to this std in the keyframe chain's frame (m): the published frame "
+                          "moves onto it, once, and the background starts over (0: never)", 0.0, 1.0),
 }
 assert set(_TRACKING) == {f.name for f in fields(StabConfig)}
 

@@ -213,7 +213,9 @@ def _mirrored(frames, ref):
 def test_the_anchor_holds_a_fast_approach_to_the_corner(side):
     """moving_fast_approach (3 m/s from 21 m): the chain's drift, 1-2 px by the time the car is near,
     is pulled back by the anchor (frames in view, start frames 0 and 7); at a right-hand corner too,
-    whose vertical edge and wall base are the mirror image (the wall runs the other way in the image)."""
+    whose vertical edge and wall base are the mirror image (the wall runs the other way in the image).
+    The frame is kept on the calibration (``anchor_recentre_m`` 0): moved onto the corner it measured at
+    ~3 s, it is 26-28 px from this reference by design (test_stabilize checks that move)."""
     d, frames, ref = _committed("moving_fast_approach")
     frames, ref = frames[:185], ref[:185]  # the car stops at ~frame 190; the corner is in view throughout
     if side == "right":
@@ -221,7 +223,8 @@ def test_the_anchor_holds_a_fast_approach_to_the_corner(side):
     free, anchored = [], []
     for start in (0, 7):
         free.append(_corner_errors(frames[start:], ref[start:], ref[start], StabConfig(corner_anchor=False)))
-        anchored.append(_corner_errors(frames[start:], ref[start:], ref[start], StabConfig(corner_anchor=True)))
+        anchored.append(_corner_errors(frames[start:], ref[start:], ref[start],
+                                       StabConfig(corner_anchor=True, anchor_recentre_m=0.0)))
     free, anchored = np.concatenate(free), np.concatenate(anchored)
     assert np.median(anchored) < 0.7 * np.median(free)
     assert np.median(anchored) < 1.0

@@ -667,6 +667,24 @@ def test_recentring_moves_the_published_frame_onto_the_measured_corner_once():
     assert all(r.quality.frame == 0 for r in res) and np.median([errors(r.H, h)[0] for r, h in zip(res, truth)]) < 0.1
 
 
+def test_a_corner_first_measured_far_away_is_moved_onto_once_it_is_known():
+    """moving_fast_approach starts 21 m from the corner: its first keyframe knows the corner only to ~8 cm
+    in depth, so the frame is not moved then, and the calibration puts the true corner 72 cm from the
+    origin, 30 px at the corner by the end if it is kept (``anchor_recentre_m`` 0). Once the corner in the
+    keyframe chain's frame is known to ``anchor_recentre_m`` (~3 s), the frame moves onto it, once: from
+    then on the published corner is within a pixel of the true one."""
+    d = drive_format.load(ROOT / "sim_data/moving_fast_approach/drive.yaml")
+    frames, Ht, M = _decoded(d)
+    at_corner = [recentred(M) @ h for h in Ht]
+    _, kept = run(frames, Ht, StabConfig(anchor_recentre_m=0.0), H0=d.image_to_ground)
+    _, moved = run(frames, Ht, H0=d.image_to_ground)
+    epochs = [r.quality.frame for r in moved]
+    first = epochs.index(1)
+    assert 30 < first < 150 and epochs == [0] * first + [1] * (len(epochs) - first)
+    assert all(r.quality.frame == 0 for r in kept) and errors(kept[-1].H, at_corner[-1])[0] > 10.0
+    assert max(errors(r.H, h)[0] for r, h in zip(moved[first:], at_corner[first:])) < 1.5
+
+
 def test_committed_drive_black_run_is_flagged_and_recovered():
     d, frames, ref, moved = _committed("moving_approach")
     f = list(frames[:120])

@@ -91,12 +91,26 @@ and by ``tests/test_stabilize.py`` on exact synthetic warps):
   at the corner: the sim's 2 cm of camera height puts the true corner 11-72 cm
   from the origin on the committed moving drives (1.8 m on the two vibrating ones,
   whose calibration caught a pitch), a constant offset on the ground that grows to tens
-  of pixels as the car nears the corner. Once the first keyframe's measurements
-  know it to 3 cm (~0.5 s; 5 of the 8 committed moving drives), the published
-  frame moves onto it, once, and the background starts over (`StabQuality.frame`).
-  Over the 8 drives x 6 start frames (``bench/stabilize.py``, against the truth
-  moved onto the true corner): 0.37 / 1.56 -> 0.30 / 1.19 px, ground 1.48 ->
-  1.35 cm; the corner found is 0.4-2.1 cm from the truth. The end-of-drive false
+  of pixels as the car nears the corner. Once the corner's position in the
+  keyframe chain's frame is known to 3 cm, the published frame moves onto it,
+  once, and the background starts over (`StabQuality.frame`). On 5 of the 8
+  committed moving drives the first keyframe's measurements know it that well
+  (~0.5 s); the other 3 start 16-21 m away, where a pixel is 50-70 cm of depth,
+  and get there at 2.0-3.0 s (moving_fast_approach: 72 cm off until then, 30 px
+  at the corner by the end). Over the 8 drives x 6 start frames
+  (``bench/stabilize.py``, against the truth moved onto the true corner): 0.37 /
+  1.56 px, ground 1.48 cm never moved; 0.30 / 1.19 px, 1.35 cm moved on the first
+  keyframe only; 0.25 / 0.97 px, 1.25 cm moved later too (start frames 1, 5, ...
+  19: 0.30 / 1.17 px, 1.30 cm -> 0.26 / 1.05 px, 1.34 cm: the corner gains, the
+  ground, which the far frames before the move dominate, does not); the corner
+  found is 0.4-5 cm from the truth (the late ones measured at 10-25 cm of depth
+  a pixel). The late move restarts the background while the region is still
+  small: those 3 drives say CLEAR 0.4-0.9 s later or 0.1 s earlier
+  (moving_fast_approach 4.53 -> 4.97 s, moving_vibration_empty 4.23 -> 5.10,
+  moving_empty 4.67 -> 4.60), and no alert changes on them. Of the 32 moving
+  drives rendered with new seeds (``bench/detection.py --reseed`` 1000-4000) one
+  changes: moving_vibration_approach_seed1124, UNAVAILABLE 66% -> 44% of the
+  time, says APPROACHING 1.17 s after emergence, 63 deg from the person. The end-of-drive false
   alarm of moving_walking_away at 960x540 through 1 cm texels came from that
   offset and is gone with it; the committed drives' detection figures are
   unchanged. A corner whose vertical edge does not point at the camera's vertical
@@ -260,7 +274,7 @@ class StabConfig:
     anchor_noise_px: float = 0.2  # error of one corner measurement (px): edges quantised to the pixel grid
     anchor_bias_px: float = 0.1  # ... and its constant part, which averaging over frames does not remove (px)
     anchor_min_samples: int = 3  # corner measurements a keyframe's frames need before it is corrected
-    anchor_recentre_m: float = 0.03  # the first anchor update knows the corner this well (m): frame moved to it (0: no)
+    anchor_recentre_m: float = 0.03  # the corner known this well in the chain's frame (m): frame moved to it (0: no)
 
     def __post_init__(self) -> None:
         if not 0.1 <= self.scale <= 1.0:
@@ -1024,14 +1038,17 @@ class Stabilizer:
         self._recentre()
 
     def _recentre(self) -> None:
-        """If the anchor filter's first update (the first keyframe's corner measurements, ~0.5 s into a
-        moving drive) puts the corner under the drive's calibration to within ``anchor_recentre_m`` (each
-        axis' std), move the published frame onto it, once: the contract puts the origin at the corner,
-        and a calibration error (the sim's 2 cm of camera height: 22 cm at the corner from 13 m) otherwise
-        stays in every homography and grows in pixels as the car nears the corner. Only then: the
-        published quality's ``frame`` counts the move and the background starts over (its cells are other
-        floor now), which costs nothing while it is warming up anyway and would blind it later. The tracker
-        itself stays in the drive's frame. A parked camera does not measure the corner: it never moves.
+        """Once an anchor update puts the corner in the (re-anchored) keyframe chain's frame to within
+        ``anchor_recentre_m`` (each axis' std of ``g + e``, `corner_anchor.AnchorFilter`), move the published
+        frame onto it, once: the contract puts the origin at the corner, and a calibration error (the sim's
+        2 cm of camera height: 22 cm at the corner from 13 m) otherwise stays in every homography and grows
+        in pixels as the car nears the corner. On the first update (the first keyframe's measurements,
+        ~0.5 s into a moving drive) the chain's offset ``e`` is 0, so that is the corner's own std; a car
+        that starts far from the corner gets there later, as its measurements come nearer (module doc).
+        Only then: the published quality's ``frame`` counts the move and the background starts over (its
+        cells are other floor now), which costs little while it is warming up or the region is still small,
+        and would blind it later. The tracker itself stays in the drive's frame. A parked camera does not
+        measure the corner: it never moves.
 
         Only a corner whose measured vertical edge points at the camera's vertical vanishing point (within
         ``RECENTRE_MAX_VERTICAL_DEG``, `corner_anchor.vertical_direction`): a search that locked onto some
@@ -1040,7 +1057,12 @@ class Stabilizer:
         corner edge, is 43 deg off (its "corner" 1.45 m from the true one)."""
         limit = self.cfg.anchor_recentre_m
         a = self._anchor
-        if not limit > 0 or self._moved is not None or a.updates != 1 or math.sqrt(max(a.P[0, 0], a.P[1, 1])) > limit:
+        if not limit > 0 or self._moved is not None or a.updates == 0:
+            return
+        # the corner in the (re-anchored) chain's frame is g + e: its uncertainty, not g's alone (the chain's
+        # offset is 0 with no uncertainty on the first keyframe, so the first update asks g's)
+        P = a.P[:2, :2] + a.P[2:4, 2:4] + a.P[:2, 2:4] + a.P[2:4, :2]
+        if math.sqrt(max(P[0, 0], P[1, 1])) > limit:
             return
         corner = _proj(np.linalg.inv(self._H), a.x[None, :2])[0]
         up = vertical_direction(self._H, corner, self.shape)

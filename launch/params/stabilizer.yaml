@@ -82,7 +82,8 @@ stabilizer:
                             # start frames, against 1.41 / 1.56 px; ground 1.25 / 1.38 cm against 1.31 / 1.38)
     anchor_bias_px: 0.1     # ... of which this much is a constant offset that averaging does not remove
     anchor_min_samples: 3   # a keyframe is re-anchored once its frames gave 3 corner measurements
-    anchor_recentre_m: 0.03 # a moving car's first keyframe measured the corner to 3 cm: the frame moves onto it
+    anchor_recentre_m: 0.03 # the corner measured to 3 cm (a moving car's first keyframe; later if it starts far
+                            # away): the published frame moves onto it, once
     # --- where features may be (points off the ground plane break a homography) ---
     max_range_m: 25.0       # ground within 25 m of the corner; beyond, pixels are metres long and texture smears
     mask_margin_px: 4.0     # features keep >= 4 px from the ground's edge (wall base, horizon)
