@@ -31,17 +31,19 @@ those of sim_data/, bit for bit):
 
 - The twins' null of D is 0.12-0.27 grey, against 0.072 on parked_empty.
 - The person alone, at -0.5 s (best window): moving_approach 4.8,
-  moving_vibration_approach 1.2, moving_fast_approach 0.6 (3 m/s from 21 m:
-  the region is small and far until late), moving_slow_approach_bright 2.8.
+  moving_vibration_approach 1.2, moving_fast_approach 0.3 (3 m/s from 21 m:
+  the region is small and far until late; valid only from 3.47 s, after its
+  frame moved onto the corner at 2.97 s), moving_slow_approach_bright 2.8.
   Even with nothing left of the floor, only moving_approach would be in reach
-  0.5 s before emergence. (moving_fast_approach's frame stays 71 cm from the
-  corner: its first keyframe never knows the corner to ``anchor_recentre_m``.
-  Through the true homographies, i.e. centred on the corner, its person alone
-  is 1.0-1.9, so the offset is not what keeps it out of reach; measured
-  separately.)
-- The oracle over the twin's null at -0.5 s: 2.2, 1.0, 4.0 and 0.7. The floor's
+  0.5 s before emergence. (Before the stabiliser moved a far-starting car's
+  frame onto the corner late, moving_fast_approach's frame stayed 71 cm from
+  it, valid from 3.0 s and 0.6 alone; through the true homographies, centred
+  on the corner, 1.0-1.9: the offset was not what kept it out of reach;
+  measured separately.)
+- The oracle over the twin's null at -0.5 s: 2.2, 1.0, 2.9 and 0.7. The floor's
   residual at the person's bearing is as large as the person's signal, of
-  either sign: moving_fast_approach's 4.0 is the floor, the person there is 0.6.
+  either sign: moving_fast_approach's 2.9 is the floor, the person there is 0.3
+  (before the late move: 4.0 and 0.6).
 - At 960x540 (``--size 960x540``) it is no better: the twins' null is 0.10-0.39
   against parked_empty's 0.055 (moving_approach 0.39, seven times), and the
   person alone at -0.5 s 3.4 / 1.3 / 3.5 / 2.2 (the same order). Finer pixels
