@@ -46,8 +46,10 @@ those of sim_data/, bit for bit):
   (before the late move: 4.0 and 0.6).
 - At 960x540 (``--size 960x540``) it is no better: the twins' null is 0.10-0.39
   against parked_empty's 0.055 (moving_approach 0.39, seven times), and the
-  person alone at -0.5 s 3.4 / 1.3 / 3.5 / 2.2 (the same order). Finer pixels
-  see less sensor noise, and more of the floor's texture change.
+  person alone at -0.5 s 3.4 / 1.3 / 1.6 / 2.2 (the same order; moving_fast_approach
+  3.5 before its frame moved onto the corner late, at 2.03 s here, which restarts
+  the background). Finer pixels see less sensor noise, and more of the floor's
+  texture change.
 - Through the true homographies the twin's null is 0.31 as rendered, 0.34 with
   the blur, 0.105 untextured (measured separately: with paving joints only
   off 0.31, contrast only off 0.32, grain only off 0.34; a lossless twin
