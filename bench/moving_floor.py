@@ -122,6 +122,8 @@ def scenario(name: str, size: tuple[int, int] | None) -> Scenario:
     """The committed scenario ``name``, its camera at ``size`` (W, H) if given."""
     sc = load_scenario(ROOT / "sim_data/scenarios" / f"{name}.yaml")
     if size:
+        if sc.codec.name == "h264" and size[0] % 64:  # as load_scenario says: libx264 is not repeatable there
+            raise SystemExit(f"--size {size[0]}x{size[1]}: {name} is H.264, whose width must be a multiple of 64")
         sc = dataclasses.replace(sc, camera=dataclasses.replace(sc.camera, width=size[0], height=size[1]))
     return sc
 
