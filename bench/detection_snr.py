@@ -149,11 +149,21 @@ def null_sum_spread(D_empty: np.ndarray, w: int) -> float:
     return float(np.median(1.4826 * np.median(np.abs(S - np.median(S, axis=0)), axis=0)))
 
 
+def along_truth(t: np.ndarray, bearings: np.ndarray, D: np.ndarray, tt: np.ndarray, bb: np.ndarray) -> np.ndarray:
+    """D at the person's true bearing (rows ``tt`` / ``bb`` of `first_person`), frame by frame."""
+    return np.array([np.interp(np.interp(ti, tt, bb), bearings, Di) for ti, Di in zip(t, D)])
+
+
+def null_spread(D: np.ndarray) -> float:
+    """Median over bearing bins of D's spread in time."""
+    return float(np.median(D.std(axis=0)))
+
+
 def oracle_snr(t: np.ndarray, bearings: np.ndarray, D: np.ndarray, truth: drive_format.Truth,
                spreads: dict[int, float]) -> dict[float, list[float]]:
     """Per lead: |sum of D along the true bearing over the last w frames| / its null spread, per window w."""
     te, tt, bb = first_person(truth)
-    along = np.array([np.interp(np.interp(ti, tt, bb), bearings, Di) for ti, Di in zip(t, D)])
+    along = along_truth(t, bearings, D, tt, bb)
     out = {}
     for lead in ORACLE_LEADS:
         k = int(np.searchsorted(t, te - lead, side="right"))  # frames up to te - lead
@@ -175,7 +185,7 @@ def main() -> None:
     print("null noise of the step statistic D (grey levels, median over bearing bins of its spread in time):")
     empty = {name: profiles(name) for name in args.empty}
     for name, (_, b, x) in empty.items():
-        print(f"  {name:34s} {float(np.median(step_statistic(x, b).std(axis=0))):.3f}")
+        print(f"  {name:34s} {null_spread(step_statistic(x, b)):.3f}")
     _, b, x_empty = empty[args.empty[0]]
     tests = Tests(b, x_empty)
     print(f"\nper-frame SNR at the true bearing, nulls from {args.empty[0]}: "

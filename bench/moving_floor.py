@@ -98,7 +98,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from detection_snr import ORACLE_LEADS, first_person, null_sum_spread, step_statistic
+from detection_snr import ORACLE_LEADS, along_truth, first_person, null_spread, null_sum_spread, step_statistic
 from throughput import cache_dir, rendered
 
 from vehicle_nlos import drive as drive_format
@@ -147,16 +147,6 @@ def profiles(yml: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
     return np.array([p.stamp for p in ps]), np.asarray(ps[0].bearings_deg), x, np.array([p.valid for p in ps])
 
 
-def along(t: np.ndarray, bearings: np.ndarray, D: np.ndarray, tt: np.ndarray, bb: np.ndarray) -> np.ndarray:
-    """D at the person's true bearing, frame by frame."""
-    return np.array([np.interp(np.interp(ti, tt, bb), bearings, Di) for ti, Di in zip(t, D)])
-
-
-def null_spread(D: np.ndarray) -> float:
-    """Median over bins of D's spread in time."""
-    return float(np.median(D.std(axis=0)))
-
-
 def report(name: str, approach: Path, twin: Path, parked_null: float) -> None:
     t, b, xa, va = profiles(approach)
     tw, _, xt, vt = profiles(twin)
@@ -172,7 +162,7 @@ def report(name: str, approach: Path, twin: Path, parked_null: float) -> None:
     away = np.abs(b[None, :] - np.interp(t, tt, bb)[:, None]) > AWAY_DEG
     before = ok & (t < te)
     diff_noise = float(1.4826 * np.median(np.abs(diff[before][away[before]])))
-    sig, alone = along(t, b, Da, tt, bb), along(t, b, diff, tt, bb)
+    sig, alone = along_truth(t, b, Da, tt, bb), along_truth(t, b, diff, tt, bb)
     print(f"{name}: emerges at {te:.2f} s, valid from {t[ok][0]:.2f} s; twin's null of D {twin_null:.3f} "
           f"(parked_empty {parked_null:.3f}); the two renders' difference {diff_noise:.3f}")
     for lead in ORACLE_LEADS:

@@ -263,6 +263,13 @@ class AnchorFilter:
         self.updates = 0  # keyframes folded in
         self.P = np.diag([1e4, 1e4, 0.0, 0.0, bias_px ** 2, bias_px ** 2])
 
+    def corner_std(self) -> float:
+        """The larger axis' std (m) of the corner in the re-anchored chain's frame, ``g + e``: after an update
+        the chain is shifted by ``-e``, so where it puts the corner is known this well (on the first keyframe
+        ``e`` is 0 with no uncertainty: that is g's own std)."""
+        P = self.P[:2, :2] + self.P[2:4, 2:4] + self.P[:2, 2:4] + self.P[2:4, :2]
+        return math.sqrt(max(P[0, 0], P[1, 1]))
+
     def update(self, seen: np.ndarray, J: np.ndarray, n: int, hops: int) -> np.ndarray:
         """Fold in the mean ground position ``seen`` of ``n`` corner measurements made with Jacobian ``J``
         on the keyframe ``hops`` keyframes after the last update's (the first update: on the first

@@ -1039,7 +1039,7 @@ class Stabilizer:
 
     def _recentre(self) -> None:
         """Once an anchor update puts the corner in the (re-anchored) keyframe chain's frame to within
-        ``anchor_recentre_m`` (each axis' std of ``g + e``, `corner_anchor.AnchorFilter`), move the published
+        ``anchor_recentre_m`` (`corner_anchor.AnchorFilter.corner_std`), move the published
         frame onto it, once: the contract puts the origin at the corner, and a calibration error (the sim's
         2 cm of camera height: 22 cm at the corner from 13 m) otherwise stays in every homography and grows
         in pixels as the car nears the corner. On the first update (the first keyframe's measurements,
@@ -1057,12 +1057,7 @@ class Stabilizer:
         corner edge, is 43 deg off (its "corner" 1.45 m from the true one)."""
         limit = self.cfg.anchor_recentre_m
         a = self._anchor
-        if not limit > 0 or self._moved is not None or a.updates == 0:
-            return
-        # the corner in the (re-anchored) chain's frame is g + e: its uncertainty, not g's alone (the chain's
-        # offset is 0 with no uncertainty on the first keyframe, so the first update asks g's)
-        P = a.P[:2, :2] + a.P[2:4, 2:4] + a.P[:2, 2:4] + a.P[2:4, :2]
-        if math.sqrt(max(P[0, 0], P[1, 1])) > limit:
+        if not limit > 0 or self._moved is not None or a.updates == 0 or a.corner_std() > limit:
             return
         corner = _proj(np.linalg.inv(self._H), a.x[None, :2])[0]
         up = vertical_direction(self._H, corner, self.shape)
