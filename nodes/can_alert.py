@@ -6,8 +6,9 @@ publishes ``nlos/can_status``. The decisions (UNAVAILABLE when blind, fault
 bits, counters, CRC) are `vehicle_nlos.can.alerts.CanAlertLogic`; this shell
 owns the bus (`ResilientSender`: failures never stop the pipeline) and the
 optional candump ``-L`` log of every frame that went out, stamped with the
-executor clock: drive time in replay (a level change carries its camera
-frame's stamp; two replays give identical logs), the monotonic clock live.
+drive time of the camera frame it reports (the periodic frames of a silent
+camera with their tick time: `vehicle_nlos.can.alerts`); two replays give
+identical logs. Live the stamps are the monotonic clock's, the cameras' time base.
 """
 
 from __future__ import annotations
@@ -39,7 +40,7 @@ class CanAlert(Node):
         "can_log": Param("", "write every frame sent to this candump -L log ('' = none)"),
         "detection_timeout_s": Param(0.3, "no detection for this long (or 2.5 frame spacings, if longer) -> "
                                      "UNAVAILABLE", min=0.01, max=10.0),
-        "fault_hold_s": Param(0.5, "FAULT_CAN_SEND (and UNAVAILABLE) held after a send failure", min=0.0, max=60.0),
+        "fault_hold_s": Param(0.5, "FAULT_CAN_SEND held after a send failure (meanwhile UNAVAILABLE instead of CLEAR)", min=0.0, max=60.0),
         "send_timeout_s": Param(0.005, "how long one send may block on a full transmit buffer", min=0.0, max=1.0),
         "nominal_rate_hz": Param(0.0, "expected frame rate for FAULT_RATE_LOW (0 = the highest measured over "
                                  "a full 1 s window)", min=0.0, max=1000.0),

@@ -275,6 +275,83 @@ def test_clear_only_ever_follows_a_fresh_valid_clear_detection(codec):
                     assert last_good_clear == t and t - last_fail >= 0.5
 
 
+def test_a_lost_frame_never_hides_an_approach_but_clear_waits_for_the_hold(codec):
+    """A send failure: NLOS_STATUS says FAULT_CAN_SEND for ``fault_hold_s``; meanwhile NLOS_ALERT says
+    UNAVAILABLE instead of CLEAR (frames were lost), but an APPROACHING goes out at the next tick."""
+    rec = Recorder(codec)
+    logic = CanAlertLogic(codec, rec, AlertConfig(fault_hold_s=0.5))
+    for k in range(60):
+        t = k / FPS
+        rec.fail = k == 30  # the frame of the change to APPROACHING at 1.0 s is lost
+        logic.on_detection(det(t, AlertLevel.APPROACHING if t >= 1.0 - 1e-9 else AlertLevel.CLEAR), t)
+        rec.fail = False
+        if k % 3 == 0:
+            logic.on_alert_tick(t)
+            logic.on_status_tick(t)
+    levels = [(round(t, 3), a["ALERT_LEVEL"]) for t, a in rec.alerts()]
+    assert [lv for t, lv in levels if t >= 1.0] == ["APPROACHING"] * 10  # the tick at 1.0 s already says it
+    assert all(s["FAULT_CAN_SEND"] == 1 for t, s in rec.statuses() if 1.0 <= t < 1.5)
+    assert all(s["FAULT_CAN_SEND"] == 0 for t, s in rec.statuses() if t < 1.0 or t >= 1.5 + 1e-9)
+    rec2 = Recorder(codec)
+    logic = CanAlertLogic(codec, rec2, AlertConfig(fault_hold_s=0.5))
+    for k in range(60):  # the same with nothing there: CLEAR only once the hold is over
+        t = k / FPS
+        logic.on_detection(det(t), t)
+        rec2.fail = k == 30  # the tick of 1.0 s is lost
+        if k % 3 == 0:
+            logic.on_alert_tick(t)
+        rec2.fail = False
+    after = [(round(t, 3), a["ALERT_LEVEL"]) for t, a in rec2.alerts() if t > 1.0]
+    assert {lv for t, lv in after if t < 1.5} == {"UNAVAILABLE"} and after[-1][1] == "CLEAR"
+    assert min(t for t, lv in after if lv == "CLEAR") == pytest.approx(1.5, abs=1 / FPS + 1e-6)
+
+
+@pytest.mark.parametrize("fps", [25.0, 24.0, 30.0])
+def test_every_frame_carries_the_stamp_of_the_camera_frame_it_reports(codec, fps):
+    """The contract's replay log: each frame stamped with the drive time of its camera frame. At 25 fps
+    the 100 ms ticks fall between frames: a tick reports (and is stamped with) the latest frame."""
+    rec = Recorder(codec)
+    logic = CanAlertLogic(codec, rec)
+    frames, k, tick = [], 0, 0.1
+    while k / fps < 3.0:
+        t = k / fps
+        while tick < t - 1e-9:  # the executor runs a tick due before the next frame's stamp first
+            logic.on_alert_tick(tick)
+            logic.on_status_tick(tick)
+            tick = round(tick + 0.1, 9)
+        logic.on_detection(det(t, AlertLevel.MOTION if 1.0 <= t < 2.0 else AlertLevel.CLEAR), t)
+        frames.append(t)
+        k += 1
+    stamps = [t for _, t, _ in rec.frames]
+    assert all(any(abs(t - f) < 1e-9 for f in frames) for t in stamps)
+    assert stamps == sorted(stamps) and max(b - a for a, b in zip(stamps, stamps[1:])) <= 0.1 + 1 / fps + 1e-9
+
+
+def test_frame_rate_after_an_outage_counts_the_frames_of_the_last_second(codec):
+    rec = Recorder(codec)
+    logic = CanAlertLogic(codec, rec, AlertConfig(nominal_rate_hz=30.0))
+    last = _feed(logic, 0.0, 3.0, 30.0)  # 3 s at 30 fps, then nothing for 1 s, then 30 fps again
+    assert logic.frame_rate(last) == pytest.approx(30.0)
+    _feed(logic, 4.0, 4.18, 30.0)  # 6 frames in the last second
+    assert logic.frame_rate(4.167) == pytest.approx(6.0)
+    _, status = rec.statuses()[-1]
+    assert status["FRAME_RATE"] == pytest.approx(6.0, abs=0.5) and status["FAULT_RATE_LOW"] == 1
+    _feed(logic, 4.2, 5.2, 30.0)  # the window is full again
+    assert logic.frame_rate(5.167) == pytest.approx(30.0) and rec.statuses()[-1][1]["FAULT_RATE_LOW"] == 0
+
+
+def test_status_of_a_silent_camera_does_not_repeat_the_last_frame(codec):
+    rec = Recorder(codec)
+    logic = CanAlertLogic(codec, rec)
+    _feed(logic, 0.0, 2.0, 30.0)
+    _, live = rec.statuses()[-1]
+    assert live["STAB_STATE"] == "TRACKING" and live["PIXEL_COUNT"] > 0 and live["NOISE"] != "UNKNOWN"
+    logic.on_status_tick(4.0)
+    _, silent = rec.statuses()[-1]
+    assert silent["FAULT_NO_FRAMES"] == 1 and silent["STAB_STATE"] == "LOST"
+    assert silent["PIXEL_COUNT"] == 0 and silent["NOISE"] == "UNKNOWN" and silent["FRAME_RATE"] == 0
+
+
 # ---------------------------------------------------------------- the node in the executor
 
 
@@ -328,7 +405,9 @@ def test_camera_dropout_keeps_the_heartbeat_and_says_unavailable(tmp_path):
     log, statuses = run_node(tmp_path, drive(10.0, skip=lambda t: 4.0 <= t < 6.0))
     alerts = decode_log(log, "NLOS_ALERT")
     times = [t for t, _ in alerts]
-    assert max(b - a for a, b in zip(times, times[1:])) <= 0.1 + 1e-6  # no heartbeat gap
+    # no heartbeat gap: the ticks carry their camera frame's stamp (at most a frame before the tick) while
+    # frames come, and the tick time once the camera is silent
+    assert max(b - a for a, b in zip(times, times[1:])) <= 0.1 + 1 / FPS + 1e-6
     during = {sig["ALERT_LEVEL"] for t, sig in alerts if 4.3 < t < 6.0}
     assert during == {"UNAVAILABLE"}
     # at 6.0 the frame of 6.0 says CLEAR at once; the tick due at 6.0 waits for that frame and says it too

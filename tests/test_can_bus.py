@@ -317,6 +317,23 @@ def test_sender_backs_off_and_reopens_a_bus_that_is_gone(codec):
     sender.close()
 
 
+def test_a_bus_that_comes_back_is_used_within_one_alert_cycle():
+    """The default back-off is capped at the NLOS_ALERT cycle: after a 2 s outage the first frame
+    tried once the bus works again goes out at most 0.1 s later (a 1 s cap kept it silent ~0.6 s)."""
+    bus = FailingBus(open_bus("virtual", "back-off"))
+    sender = ResilientSender(lambda: bus, reopen_after=1000)
+    frame = can.Message(arbitration_id=0x2A0, data=bytes(8), is_extended_id=False)
+    sent = []
+    for k in range(50):  # a tick every 0.1 s; the bus fails from 0.5 s to 2.5 s
+        t = round(k * 0.1, 9)
+        bus.failing = 0.5 <= t < 2.5
+        if sender.send(frame, t):
+            sent.append(t)
+    assert not [t for t in sent if 0.5 <= t < 2.5] and min(t for t in sent if t >= 2.5) <= 2.6 + 1e-9
+    assert bus.attempts >= 15  # still tried on (nearly) every cycle of the outage
+    sender.close()
+
+
 def test_sender_survives_a_bus_missing_at_start():
     calls = []
 

@@ -290,6 +290,23 @@ def test_a_small_region_is_unavailable_while_the_detector_keeps_learning_from_it
     assert invalid[60].level == U and invalid[60].faults & Fault.STARTUP
 
 
+@pytest.mark.parametrize("upstream", [Fault.NONE, Fault.BACKGROUND_RESET, Fault.CORRUPT_FRAME, Fault.NO_FRAMES])
+def test_a_frame_lost_upstream_says_why_not_that_the_region_is_small(upstream):
+    """An invalid frame, homography or residual reaches the detector with 0 pixels: that says nothing
+    about the region, so the fault bits are the upstream ones (STAB_LOST for a lost homography), not
+    REGION_SMALL, which a consumer would read as "the floor is out of view"."""
+    profiles = make_profiles(None, 120)
+    bad = range(70, 80)
+    for k in bad:
+        p = profiles[k]
+        p.valid, p.x, p.n_pixels, p.faults = False, np.full_like(p.x, np.nan), 0, upstream
+        if upstream == Fault.NONE:
+            p.quality = StabQuality(state=StabState.LOST)
+    dets = run(profiles)
+    expected = Fault.STAB_LOST if upstream == Fault.NONE else upstream
+    assert all(dets[k].level == U and dets[k].faults == expected for k in bad)
+
+
 def test_a_gap_in_the_stream_resets_and_rewarms():
     cfg = DetectorConfig()
     profiles = [p for p in make_profiles(None, 150) if not 2.0 <= p.stamp < 2.8]

@@ -484,14 +484,16 @@ class Detector:
         faults = Fault.NONE
         if p.quality.state == StabState.LOST:
             faults |= Fault.STAB_LOST
-        if p.n_pixels < self.cfg.min_pixels:
+        # the pixel count is a measurement only if the frame got as far as the inference: an invalid frame,
+        # homography or residual upstream carries 0, which says nothing about the region's size
+        if p.n_pixels < self.cfg.min_pixels and (p.valid or not (faults or p.faults)):
             faults |= Fault.REGION_SMALL
         x, std, b = (np.asarray(a, dtype=np.float64) for a in (p.x, p.std, p.bearings_deg))
         shapes_ok = x.ndim == 1 and x.shape == std.shape == b.shape and x.size >= 3
         if not p.valid:  # invalid profiles carry NaN by design; say why if we can
             faults |= p.faults
-            if not faults and self._startup:
-                faults |= Fault.STARTUP  # the pipeline upstream is still warming up (background, noise)
+            if not faults:  # the inference's own reason: its noise not learnt yet, or too little seen
+                faults |= Fault.STARTUP if self._startup else Fault.REGION_SMALL
         elif not shapes_ok or not (np.all(np.isfinite(x)) and np.all(np.isfinite(std)) and np.all(std > 0)):
             faults |= Fault.CORRUPT_FRAME
         if shapes_ok and (self._bearings is None or self._bearings.shape != b.shape):

@@ -15,22 +15,35 @@ Rules (shared/spec/can-alerts.md):
   larger of ``detection_timeout_s`` and `FRAME_GAPS` times the shortest of the
   recent frame spacings, the nominal period: a 3 fps drive's frames are 0.33 s
   apart, and between them the system is not blind, while a stalling camera's
-  gaps do not lengthen it), when it is invalid or carries any fault bit (but
-  FAULT_RATE_LOW, below), and while
-  a CAN send fault is active. A send failure is reported on the next
-  frame that does go out (FAULT_CAN_SEND, level UNAVAILABLE) and held for
-  ``fault_hold_s`` after the last failure, so a consumer sees it.
-- Every frame is stamped with the executor clock ``now``. In replay that is
-  drive time: the deterministic executor sets it to the camera frame's stamp
-  before delivering what was computed from that frame, so a frame sent on a
-  level change carries the stamp of the camera frame whose detection changed
-  it (``Detection.stamp``), and a periodic frame the tick time T (it reports
-  the detection of the last camera frame at or before T: the executor holds a
-  tick due at a frame's stamp until that frame has been through). Live it is the
-  executor's monotonic clock, the live cameras' time base. Nothing here reads
-  a clock of its own, so two replays give identical frames and stamps.
+  gaps do not lengthen it), and when it is invalid or carries any fault bit
+  (but FAULT_RATE_LOW, below).
+- A send failure is reported on the next frames that do go out (FAULT_CAN_SEND
+  on NLOS_STATUS) and held for ``fault_hold_s`` after the last failure, so a
+  consumer sees it. Meanwhile NLOS_ALERT says UNAVAILABLE instead of CLEAR (the
+  consumer may have missed frames: nothing reassuring is said), but MOTION and
+  APPROACHING go out as they are: the camera still sees, and a lost frame must
+  not hide a pedestrian (measured before: one failed frame held a true
+  APPROACHING back for 0.5 s).
+- Every frame is stamped with the drive time of the camera frame it reports
+  (shared/spec/can-alerts.md, Replay logs): the last detection's stamp
+  (``Detection.stamp``) when that frame came within the last alert cycle, so a
+  frame sent on a level change carries the stamp of the camera frame whose
+  detection changed it, and a periodic one that of the latest frame at or
+  before its tick (the deterministic executor holds a tick due at a frame's
+  stamp until that frame has been through; at 25 fps a tick at 0.1 s reports
+  the frame of 0.08 s). When no frame came within the cycle (a camera that
+  stalled, a 3 fps drive between its frames, startup) the frame is a heartbeat
+  of the state at its tick and carries the tick time ``now``, so that the
+  stamps of consecutive NLOS_ALERT frames are never more than two cycles
+  apart. ``now`` is the executor clock: drive time in replay, live the
+  monotonic clock, the live cameras' time base. Nothing here reads a clock of
+  its own, so two replays give identical frames and stamps.
 - COUNTER advances once per frame that went out (per message); a frame that
   failed is dropped, not queued.
+- FRAME_RATE is the frames processed in the last ``rate_window_s`` per second
+  (over the span of their stamps while they cover the window; frames that
+  resume after a gap are counted over the whole window, so the second after an
+  outage does not read as the full rate).
 - FAULT_RATE_LOW is set on NLOS_STATUS while frames arrive (not stale) but the
   frame rate over a full ``rate_window_s`` is below ``rate_low_fraction`` of
   the nominal rate: ``nominal_rate_hz``, or, if that is 0, the highest rate
@@ -38,6 +51,8 @@ Rules (shared/spec/can-alerts.md):
   frames/s and now delivers 12 is dropping frames). It is a diagnosis, not
   blindness: NLOS_ALERT keeps the detector's level, since every frame that
   does arrive is still seen.
+- While the camera is silent (stale), NLOS_STATUS says STAB_STATE LOST,
+  PIXEL_COUNT 0 and NOISE UNKNOWN: the last frame's figures no longer hold.
 """
 
 from __future__ import annotations
@@ -88,6 +103,7 @@ class CanAlertLogic:
         self.config = config
         self._transmit = transmit
         self._counters = {ALERT: 0, STATUS: 0}
+        self._cycle_s = codec.message(ALERT).cycle_time / 1000.0
         self._limits = {(m, s.name): (s.minimum, s.maximum, s.scale)
                         for m in (ALERT, STATUS) for s in codec.message(m).signals}
         self._det: Detection | None = None
@@ -132,12 +148,13 @@ class CanAlertLogic:
         """The periodic NLOS_STATUS."""
         _, faults = self.assess(now, STATUS)
         det = self._det
-        noise = det.noise if det is not None else math.nan
+        fresh = det is not None and not self._stale(now)
+        state = det.stab_state if fresh else StabState.INIT if det is None else StabState.LOST
         signals: dict[str, float | int | str] = {
-            "STAB_STATE": int(det.stab_state if det is not None else StabState.INIT),
+            "STAB_STATE": int(state),
             "FRAME_RATE": self._clip(STATUS, "FRAME_RATE", self.frame_rate(now)),
-            "PIXEL_COUNT": self._clip(STATUS, "PIXEL_COUNT", det.n_pixels if det is not None else 0),
-            "NOISE": self._noise(noise),
+            "PIXEL_COUNT": self._clip(STATUS, "PIXEL_COUNT", det.n_pixels if fresh else 0),
+            "NOISE": self._noise(det.noise if fresh else math.nan),
             "SEND_ERRORS": int(self._clip(STATUS, "SEND_ERRORS", self.send_errors)),
         }
         for bit in Fault:  # single bits only; the DBC has one signal per bit
@@ -160,16 +177,25 @@ class CanAlertLogic:
                 faults |= Fault.RATE_LOW
         if now < self._fault_until or self._unreported[message]:
             faults |= Fault.CAN_SEND
-        if det is None or not det.valid or faults & ~Fault.RATE_LOW:  # a low rate is not blindness
+        if det is None or not det.valid or faults & ~(Fault.RATE_LOW | Fault.CAN_SEND):  # a low rate is not blindness
             return AlertLevel.UNAVAILABLE, faults
-        return AlertLevel(int(det.level)), faults
+        level = AlertLevel(int(det.level))
+        if faults & Fault.CAN_SEND and level == AlertLevel.CLEAR:  # frames were lost: nothing reassuring
+            return AlertLevel.UNAVAILABLE, faults
+        return level, faults
 
     def frame_rate(self, now: float) -> float:
-        """Detections per second over the last window (0 once they stopped)."""
-        if len(self._stamps) < 2 or self._stale(now):
+        """Detections per second over the last window (0 once they stopped): over the span of their stamps
+        while they cover the window (or, at the start, all there is), else their number over the window."""
+        n = len(self._stamps)
+        if n == 0 or self._stale(now):
             return 0.0
         span = self._stamps[-1] - self._stamps[0]
-        return (len(self._stamps) - 1) / span if span > 0 else 0.0
+        window = self.config.rate_window_s
+        full = self._window_full()
+        if n >= 2 and (span >= 0.9 * window or not full):
+            return (n - 1) / span if span > 0 else 0.0
+        return n / window if full else 0.0  # frames resumed after a gap inside the window
 
     def _window_full(self) -> bool:
         """Frames have been counted for (nearly) a whole rate window: FRAME_RATE is a measurement."""
@@ -210,9 +236,16 @@ class CanAlertLogic:
         self._tried_level = level  # a failed change is not retried per detection: the next tick sends it
         self._send(ALERT, signals, now)
 
+    def _stamp(self, now: float) -> float:
+        """The drive time of the camera frame a frame sent at ``now`` reports (module doc)."""
+        det = self._det
+        if det is not None and now - self._cycle_s < det.stamp <= now:
+            return det.stamp
+        return now
+
     def _send(self, name: str, signals: dict[str, float | int | str], now: float) -> bool:
         data = self.codec.encode(name, signals, self._counters[name])
-        frame = can.Message(timestamp=now, arbitration_id=self.codec.frame_id(name), data=data,
+        frame = can.Message(timestamp=self._stamp(now), arbitration_id=self.codec.frame_id(name), data=data,
                             is_extended_id=False, is_rx=False)
         if self._transmit(frame, now):
             self.frames_sent += 1

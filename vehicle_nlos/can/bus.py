@@ -80,11 +80,14 @@ class ResilientSender:
     caller's clock (drive time in replay). Back-off starts at
     ``backoff_initial_s``, doubles per consecutive failure up to
     ``backoff_max_s``, and resets on success; after ``reopen_after``
-    consecutive failures the bus is closed and reopened.
+    consecutive failures the bus is closed and reopened. The cap is one
+    NLOS_ALERT cycle (100 ms) by default: a periodic message is tried on every
+    cycle, so a bus that comes back is used at once (a cap of 1 s kept the bus
+    silent for up to 1 s after it had recovered).
     """
 
     def __init__(self, opener: Callable[[], can.BusABC], *, send_timeout_s: float = 0.005,
-                 backoff_initial_s: float = 0.05, backoff_max_s: float = 1.0, reopen_after: int = 5,
+                 backoff_initial_s: float = 0.05, backoff_max_s: float = 0.1, reopen_after: int = 5,
                  log: logging.Logger | None = None) -> None:
         self._opener = opener
         self.send_timeout_s = send_timeout_s
