@@ -6,7 +6,10 @@ live camera (``source: depthai`` or ``v4l2``). Each ``poll`` publishes at most
 one `Image`; a file is decoded ``read_ahead`` frames ahead in a thread (same
 frames, same order: `vehicle_nlos.camera.readahead`). A corrupt frame, a stalled camera or a lost device is published
 as an Image with ``valid=False`` (and an empty array), so downstream says
-UNAVAILABLE instead of guessing; a lost device is reopened with back-off.
+UNAVAILABLE instead of guessing; a lost device is reopened with back-off. A
+video that ends before its container's length (a recorder that stopped) ends
+with such an image at the last frame time the container promised, marked
+NO_FRAMES: the replay runs on to it, blind, as a live camera that stopped would.
 """
 
 from __future__ import annotations
@@ -134,7 +137,7 @@ class CameraIngest(SourceNode):
         image = frame.image if frame.valid else NO_IMAGE
         self.pub.publish(Image(stamp=frame.stamp, seq=frame.seq, valid=frame.valid, image=image,
                                encoding=self.param("encoding"), frame_id=self.param("frame_id"),
-                               dropped=frame.dropped))
+                               dropped=frame.dropped, faults=Fault.NO_FRAMES if frame.missing else Fault.NONE))
 
     def _publish_invalid(self, reason: str) -> None:
         """An invalid image for a live camera that is silent or gone (files report their own).

@@ -427,9 +427,10 @@ def test_every_source_refuses_a_frame_of_another_size():
     assert src.stats.invalid == 1 and src.stats.frames == 2
 
 
-def test_a_truncated_recording_is_warned_about(tmp_path, caplog):
-    """A recording cut short (a full disk, a killed recorder) decodes as a shorter drive: the
-    frames end before the container's own length, and that is said, not passed over."""
+def test_a_truncated_recording_is_warned_about_and_ends_blind(tmp_path, caplog):
+    """A recording cut short (a full disk, a killed recorder): the frames end before the container's
+    own length, and that is said, not passed over; a last, missing frame at the container's last
+    frame time makes the replay run on to it (blind: UNAVAILABLE) instead of ending early."""
     import logging
 
     from vehicle_nlos.camera.video import VideoSource
@@ -442,12 +443,15 @@ def test_a_truncated_recording_is_warned_about(tmp_path, caplog):
             path.write_bytes(data[: len(data) // 2])
         caplog.clear()
         with caplog.at_level(logging.WARNING, logger="vehicle_nlos.camera.video"), VideoSource(path, fps=30.0) as src:
-            n = sum(1 for _ in iter(src.read, None))
+            frames = list(iter(src.read, None))
         said = [r.getMessage() for r in caplog.records if "truncated" in r.getMessage()]
         if cut:
-            assert 0 < n < 90 and len(said) == 1 and "lasts 3.00 s" in said[0]
+            assert 0 < len(frames) < 90 and len(said) == 1 and "lasts 3.00 s" in said[0]
+            end = frames[-1]
+            assert not end.valid and end.missing and end.seq == 89 and end.stamp == pytest.approx(89 / 30)
+            assert not any(f.missing for f in frames[:-1])
         else:
-            assert n == 90 and not said
+            assert len(frames) == 90 and not said and not any(f.missing for f in frames)
 
 
 

@@ -175,6 +175,37 @@ def test_damaged_frames_are_survived_reported_and_unavailable(tmp_path: Path) ->
     assert all(v == "UNAVAILABLE" for t, v in levels.items() if 70 / 30 <= t <= 72 / 30)
 
 
+def test_a_recording_that_ends_early_says_unavailable_to_its_end(tmp_path: Path) -> None:
+    """A video cut short (a recorder that stopped, a full disk): the frames end at ~2 s of a container
+    that says 10 s. The camera was blind from there, so the log goes on to the container's end with
+    UNAVAILABLE and FAULT_NO_FRAMES, instead of stopping on whatever the last frame said (CLEAR)."""
+    import av
+
+    full = tmp_path / "full.mp4"
+    with av.open(str(DRIVE.parent / "video.mp4")) as src, av.open(str(full), "w",
+                                                                  options={"movflags": "faststart"}) as dst:
+        ost = dst.add_stream_from_template(src.streams.video[0])
+        for pkt in src.demux(src.streams.video[0]):
+            if pkt.dts is not None:
+                pkt.stream = ost
+                dst.mux(pkt)
+    with av.open(str(full)) as c:
+        length = c.duration / av.time_base
+        ends = [p.pos + p.size for p in c.demux(c.streams.video[0]) if p.pos is not None and p.size]
+    drive = tmp_path / "drive.yaml"
+    drive.write_text(DRIVE.read_text())
+    (tmp_path / "video.mp4").write_bytes(full.read_bytes()[: ends[59]])  # 60 whole packets: 2 s
+    result = replay(drive, can_log=tmp_path / "can.log")
+    last_frame = max(d.stamp for d in result.detections if not d.faults & msgs.Fault.NO_FRAMES)
+    assert last_frame < 2.1 and length > 9.9
+    alerts = decode_log(tmp_path / "can.log", "NLOS_ALERT")
+    assert alerts[-1][0] >= length - 0.2
+    assert {sig["ALERT_LEVEL"] for t, sig in alerts if t > last_frame + 0.3 + 1e-6} == {"UNAVAILABLE"}
+    status = [sig for t, sig in decode_log(tmp_path / "can.log", "NLOS_STATUS") if t > last_frame + 0.4]
+    assert status and all(sig["FAULT_NO_FRAMES"] for sig in status)
+    assert result.detections[-1].faults & msgs.Fault.NO_FRAMES
+
+
 def test_a_malformed_truth_is_refused_before_the_replay(tmp_path: Path) -> None:
     """--out draws truth.json into spacetime.png at the end: a malformed one was a traceback after
     the whole replay; now it is refused before the first frame, naming the key."""

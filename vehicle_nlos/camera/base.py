@@ -43,6 +43,7 @@ class Frame:
     seq: int  # frame number in the source's timeline (gaps = dropped frames)
     dropped: int = 0  # frames lost just before this one (gaps in the file, newest-wins skips)
     error: str | None = None  # why the frame is invalid
+    missing: bool = False  # invalid because no frame came at all (a recording that ends early): NO_FRAMES downstream
 
     @property
     def valid(self) -> bool:
@@ -188,6 +189,14 @@ class NominalClock:
         dropped = k - self._last - 1
         self._last = k
         return k, stamp, dropped
+
+    def skip_to(self, rel: float) -> tuple[int, float, int]:
+        """(seq, stamp, dropped) of a frame at drive time ``rel`` (s after the first frame), the frames
+        between counted as dropped."""
+        k = max(round(rel * self.fps), self._last + 1)
+        dropped = k - self._last - 1
+        self._last = k
+        return k, (k / self.fps if self.clock == "fps" or not self.use_times else rel), dropped
 
 
 class Backoff:

@@ -185,8 +185,16 @@ class VideoSource(Source):
         yield from release(0)
         length = container.duration / av.time_base if container.duration else None
         if length and last_t + 2.0 / clock.fps < length:  # a recording cut short: the frames simply end
-            self.log.warning("%s: the frames end at %.2f s, the container says it lasts %.2f s (a truncated "
-                             "file?)", self.path, last_t, length)
+            yield self._missing_until(clock, length, f"the recording ends at {last_t:.2f} s, its container "
+                                      f"says it lasts {length:.2f} s (truncated)")
+
+    @staticmethod
+    def _missing_until(clock: NominalClock, length: float, reason: str) -> Frame:
+        """A placeholder at the last frame time the container promised: the camera was blind from where the
+        frames end, as a live camera that stopped would be (the replay's clock runs on to it, and the alerts
+        say UNAVAILABLE instead of ending on whatever the last frame said)."""
+        seq, stamp, dropped = clock.skip_to(length - 1.0 / clock.fps)
+        return Frame(None, stamp, seq, dropped, reason, missing=True)
 
     def _pyav_image(self, vf) -> np.ndarray:
         if self.encoding == "bgr8":  # padded rows come back as a strided view: make it one block
@@ -226,6 +234,9 @@ class VideoSource(Source):
                 continue
             failures += 1
             if position >= total or failures > 3:  # the end, or nothing more can be read
+                if position < total:
+                    yield self._missing_until(clock, total / clock.fps, f"nothing more can be read after frame "
+                                              f"{position - failures} of the {total} the container says it has")
                 return
             seq, stamp, dropped = clock.next(None)
             yield Frame(None, stamp, seq, dropped, "OpenCV could not decode the frame")
