@@ -82,7 +82,7 @@ def log_path(codec, tmp_path):
 
 
 def test_listen_prints_one_line_per_change(log_path, capsys):
-    assert cli.main(["listen", "--log", str(log_path)]) == 0
+    assert cli.main(["listen", "--log", str(log_path)]) == 1  # the log has a bad CRC, counter faults, timeouts
     out, err = capsys.readouterr()
     lines = [line.split(None, 3) for line in out.splitlines()]
     events = [(float(t), msg, kind) for t, msg, kind, *_ in lines]
@@ -104,7 +104,7 @@ def test_listen_prints_one_line_per_change(log_path, capsys):
 
 
 def test_listen_all_prints_every_change_of_any_signal(log_path, capsys):
-    assert cli.main(["listen", "--log", str(log_path), "--all", "--message", "NLOS_ALERT"]) == 0
+    assert cli.main(["listen", "--log", str(log_path), "--all", "--message", "NLOS_ALERT"]) == 1
     lines = capsys.readouterr().out.splitlines()
     updates = [(float(line.split()[0]), line.split(None, 3)[3]) for line in lines if " update " in line]
     assert [t for t, _ in updates] == [0.0, 0.1, 0.5, 0.6, 0.95, 1.15, 2.0]
@@ -112,7 +112,7 @@ def test_listen_all_prints_every_change_of_any_signal(log_path, capsys):
 
 
 def test_listen_json_lines(log_path, capsys):
-    assert cli.main(["listen", "--log", str(log_path), "--json", "--message", "NLOS_ALERT"]) == 0
+    assert cli.main(["listen", "--log", str(log_path), "--json", "--message", "NLOS_ALERT"]) == 1
     rows = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
     assert {r["message"] for r in rows} == {"NLOS_ALERT"}
     change = rows[2]
@@ -120,7 +120,10 @@ def test_listen_json_lines(log_path, capsys):
                       "signals": {"ALERT_LEVEL": "APPROACHING", "BEARING": 20.0, "BEARING_RATE": -2.0,
                                   "CONFIDENCE": 80.0}}
     bad = rows[3]
-    assert bad["event"] == "bad_crc" and bad["signals"] == change["signals"]  # nothing of it applied
+    # nothing of it applied; the last good values are there, but not as this frame's "signals"
+    assert bad["event"] == "bad_crc" and bad["last_good"] == change["signals"] and "signals" not in bad
+    timeout = next(r for r in rows if r["event"] == "timeout")
+    assert "signals" not in timeout and timeout["last_good"]["ALERT_LEVEL"] in ("APPROACHING", "CLEAR")
 
 
 def test_decode_log_keeps_only_good_frames(log_path):
@@ -171,7 +174,7 @@ def test_listen_live_on_a_virtual_bus(codec, capsys):
         time.sleep(0.02)
     bus.shutdown()
     listener.join(timeout=10)
-    assert result.get("rc") == 0
+    assert result.get("rc") == 1  # the timeouts
     rows = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
     alert = [r for r in rows if r["message"] == "NLOS_ALERT"]
     assert alert[0]["event"] == "update" and alert[0]["signals"]["ALERT_LEVEL"] == "MOTION"
@@ -218,6 +221,19 @@ def test_an_extended_frame_with_a_dbc_id_is_not_the_dbc_message(codec, tmp_path,
     assert decode_log(log) == []
 
 
+def test_listen_exit_status_says_whether_a_log_was_clean(tmp_path, capsys):
+    """0 for a replay's log (every frame good and on time), 1 once a frame is lost or damaged."""
+    from vehicle_nlos.replay import project_share, replay
+
+    log = tmp_path / "replay.log"
+    replay(project_share() / "sim_data/parked_approach/drive.yaml", can_log=log, duration=1.5)
+    assert cli.main(["listen", "--log", str(log)]) == 0
+    lines = log.read_text().splitlines()
+    (tmp_path / "lost.log").write_text("\n".join(lines[:5] + lines[6:]) + "\n")  # one frame lost
+    assert cli.main(["listen", "--log", str(tmp_path / "lost.log")]) == 1
+    capsys.readouterr()
+
+
 BAD_LINES = ["(0.310000) can0 2A0#001122334455667",  # odd number of hex digits (was a bad_crc)
              "(inf) can0 2A0#0011223344556677",  # was {"t": Infinity in --json
              "(nan) can0 2A0#0011223344556677", "(-5.0) can0 2A0#0011223344556677",
@@ -229,7 +245,7 @@ def test_listen_reports_each_malformed_line_and_reads_on(log_path, tmp_path, cap
     """Bad lines (a logger killed mid-line leaves the last one cut) are reported as FILE:LINE: why
     and skipped; every frame after them is still decoded, the summary printed, exit status 1
     (the whole decode used to abort at the first one, with no line number)."""
-    assert cli.main(["listen", "--log", str(log_path), "--json"]) == 0
+    assert cli.main(["listen", "--log", str(log_path), "--json"]) == 1
     clean = capsys.readouterr().out
     lines = log_path.read_text().splitlines()
     bad = tmp_path / "bad.log"

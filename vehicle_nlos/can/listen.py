@@ -5,9 +5,12 @@ and prints one line per change, or JSON lines with ``--json``: every timeout,
 bad CRC, repeated or skipped counter, and every change of state (the signals
 the DBC enumerates: ALERT_LEVEL, STAB_STATE, the fault bits), with the values
 of that frame; ``--all`` prints a line whenever any signal changes (a moving
-BEARING, a varying PIXEL_COUNT). A summary goes to stderr at the end. A
-malformed log line (a logger killed mid-line cuts the last one) is a warning
-naming FILE:LINE and is skipped, the rest still decoded; the exit status is then 1.
+BEARING, a varying PIXEL_COUNT); a problem's JSON line carries the last good
+frame's values as ``last_good``, not ``signals``. A summary goes to stderr at
+the end. A malformed log line (a logger killed mid-line cuts the last one) is a
+warning naming FILE:LINE and is skipped, the rest still decoded. The exit status
+is 1 when anything was wrong (a malformed line, a timeout, a bad CRC or frame, a
+repeated or skipped counter), so a script can check a log; 2 for bad arguments.
 Extended (29-bit) frames are not the DBC's standard-ID messages, whatever their number.
 
 `decode_log` is the same check for programs (the benchmark, tests): the good
@@ -42,6 +45,8 @@ _FD_LENGTHS = frozenset((*range(9), 12, 16, 20, 24, 32, 48, 64))
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.epilog = ("exit status: 0 all frames good and on time; 1 a malformed log line, a timeout, a bad CRC or "
+                     "frame, or a repeated or skipped counter; 2 bad arguments or an unreadable log")
     src = parser.add_mutually_exclusive_group()
     src.add_argument("--log", metavar="FILE", type=Path, help="read a candump -L log (.log) instead of a bus")
     src.add_argument("--interface", metavar="I", default="",
@@ -87,13 +92,14 @@ def run(args: argparse.Namespace) -> int:
     except BrokenPipeError:  # e.g. piped into `head`
         sys.stdout = open(os.devnull, "w")  # noqa: SIM115 - keeps the interpreter's final flush quiet
         return 0
+    problems = 0
     for name, st in receiver.states.items():
         counts = ", ".join(f"{k} {v}" for k, v in sorted(st.events.items())) or "nothing received"
         print(f"{name}: {counts}", file=sys.stderr)
+        problems += sum(v for k, v in st.events.items() if k != UPDATE)
     if malformed:
         print(f"{args.log}: {len(malformed)} malformed line(s) skipped", file=sys.stderr)
-        return 1
-    return 0
+    return 1 if malformed or problems else 0
 
 
 def _listen_live(args: argparse.Namespace, receiver: AlertReceiver, out: _Printer) -> None:

@@ -55,8 +55,11 @@ class Event:
     detail: str = ""
 
     def as_dict(self) -> dict[str, Any]:
+        """JSON form: an update's ``signals``; a problem's ``last_good``, the values of the last good frame
+        (not this one's: a program reading ``signals`` of a timeout would take the stale level for news)."""
+        key = "signals" if self.kind == UPDATE else "last_good"
         return {"t": round(self.t, 6), "message": self.message, "event": self.kind,
-                "signals": dict(self.signals), "detail": self.detail}
+                key: dict(self.signals), "detail": self.detail}
 
 
 @dataclass(slots=True)
