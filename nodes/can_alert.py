@@ -38,7 +38,7 @@ class CanAlert(Node):
         "channel": Param("", "python-can channel, e.g. can0 ('' = python-can config / interface default)"),
         "bitrate": Param(500000, "bit rate in bit/s (0 = interface default)", min=0, max=8_000_000),
         "can_log": Param("", "write every frame sent to this candump -L log ('' = none)"),
-        "detection_timeout_s": Param(0.3, "no detection for this long (or 2.5 frame spacings, if longer) -> "
+        "detection_timeout_s": Param(0.2, "no detection for this long (or 2.5 frame spacings, if longer) -> "
                                      "UNAVAILABLE", min=0.01, max=10.0),
         "fault_hold_s": Param(0.5, "FAULT_CAN_SEND held after a send failure (meanwhile UNAVAILABLE instead of CLEAR)", min=0.0, max=60.0),
         "send_timeout_s": Param(0.005, "how long one send may block on a full transmit buffer", min=0.0, max=1.0),

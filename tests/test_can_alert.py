@@ -408,8 +408,8 @@ def test_camera_dropout_keeps_the_heartbeat_and_says_unavailable(tmp_path):
     # no heartbeat gap: the ticks carry their camera frame's stamp (at most a frame before the tick) while
     # frames come, and the tick time once the camera is silent
     assert max(b - a for a, b in zip(times, times[1:])) <= 0.1 + 1 / FPS + 1e-6
-    during = {sig["ALERT_LEVEL"] for t, sig in alerts if 4.3 < t < 6.0}
-    assert during == {"UNAVAILABLE"}
+    during = {sig["ALERT_LEVEL"] for t, sig in alerts if 4.15 < t < 6.0}
+    assert during == {"UNAVAILABLE"}  # the last frame's CLEAR stood 0.2 s at most (the default timeout)
     # at 6.0 the frame of 6.0 says CLEAR at once; the tick due at 6.0 waits for that frame and says it too
     assert [sig["ALERT_LEVEL"] for t, sig in alerts if abs(t - 6.0) < 1e-6] == ["CLEAR", "CLEAR"]
     assert [sig["ALERT_LEVEL"] for t, sig in alerts if 5.85 < t < 6.0] == ["UNAVAILABLE"]

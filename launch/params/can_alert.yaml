@@ -6,7 +6,7 @@ can_alert:
     channel: ""               # e.g. can0; '' = python-can config (CAN_CHANNEL, can.rc) or interface default
     bitrate: 500000           # bit/s; ignored by virtual and socketcan (set with `ip link`)
     can_log: ""               # candump -L log of every frame sent, stamped with its camera frame's drive time in replay
-    detection_timeout_s: 0.3  # no detection for this long (or 2.5 frame spacings, if longer) -> UNAVAILABLE + FAULT_NO_FRAMES
+    detection_timeout_s: 0.2  # no detection for this long (or 2.5 frame spacings, if longer) -> UNAVAILABLE + FAULT_NO_FRAMES
     fault_hold_s: 0.5         # after a send failure: FAULT_CAN_SEND for this long (UNAVAILABLE instead of CLEAR)
     send_timeout_s: 0.005     # longest a send may block on a full transmit buffer
     nominal_rate_hz: 0.0      # FAULT_RATE_LOW (status only; alerts keep their level) while the frame rate over

@@ -16,7 +16,10 @@ Rules (shared/spec/can-alerts.md):
   recent frame spacings, the nominal period: a 3 fps drive's frames are 0.33 s
   apart, and between them the system is not blind, while a stalling camera's
   gaps do not lengthen it), and when it is invalid or carries any fault bit
-  (but FAULT_RATE_LOW, below).
+  (but FAULT_RATE_LOW, below). The timeout is 0.2 s by default, the longest a
+  consumer may go without NLOS_ALERT (shared/spec/evaluation.md): a silent
+  camera's last level stands no longer than that (at 0.3 s, CLEAR went on for
+  two more ticks after the last frame).
 - A send failure is reported on the next frames that do go out (FAULT_CAN_SEND
   on NLOS_STATUS) and held for ``fault_hold_s`` after the last failure, so a
   consumer sees it. Meanwhile NLOS_ALERT says UNAVAILABLE instead of CLEAR (the
@@ -79,7 +82,7 @@ FRAME_GAPS = 2.5  # the detection timeout is at least this many of the recent fr
 class AlertConfig:
     """Timing of the alert logic (seconds of executor clock)."""
 
-    detection_timeout_s: float = 0.3  # older detection -> UNAVAILABLE + FAULT_NO_FRAMES (or FRAME_GAPS spacings)
+    detection_timeout_s: float = 0.2  # older detection -> UNAVAILABLE + FAULT_NO_FRAMES (or FRAME_GAPS spacings)
     fault_hold_s: float = 0.5  # FAULT_CAN_SEND stays set this long after the last failure
     rate_window_s: float = 1.0  # FRAME_RATE is measured over this window
     nominal_rate_hz: float = 0.0  # expected frame rate (0: the highest measured over a full window)
