@@ -77,6 +77,9 @@ def test_homography_is_taken_at_any_scale_and_camera_in_common_spellings(tmp_pat
     (lambda d: d.update(corner={"image_to_ground": [[1e-6, 2e-6, 0], [2e-6, 4e-6, 0], [0, 0, 1e-6]]}),
      "corner.image_to_ground"),  # singular, however small
     (lambda d: d.update(corner={"image_to_ground": [["a", 0, 0], [0, 1, 0], [0, 0, 1]]}), "corner.image_to_ground"),
+    (lambda d: d.update(corner={"image_to_ground": [["1", 0, 0], [0, 1, 0], [0, 0, 1]]}), "corner.image_to_ground"),
+    (lambda d: d.update(corner={"image_to_ground": [[True, 0, 0], [0, 1, 0], [0, 0, 1]]}),
+     "corner.image_to_ground"),  # a quoted number or true is refused here as for fps (it was taken as 1.0)
     (lambda d: d.update(video=7), "video"),
     (lambda d: d.update(video=""), "video"),
     (lambda d: d.update(camera="webcam"), "camera"),
@@ -112,6 +115,17 @@ def test_not_yaml_and_not_mapping(tmp_path: Path) -> None:
     with pytest.raises(DriveFormatError, match="no such drive file") as err:
         drive.load(tmp_path / "nowhere.yaml")
     assert "nowhere.yaml" in str(err.value)
+    path.write_bytes("# r\xfcckw\xe4rts\nformat: 1\n".encode("latin-1"))  # was a UnicodeDecodeError traceback
+    with pytest.raises(DriveFormatError, match="not UTF-8") as err:
+        drive.load(path)
+    assert str(path) in str(err.value)
+
+
+def test_yaml_1_2_floats_are_numbers(tmp_path: Path) -> None:
+    """YAML 1.2 (ROS 2's yaml-cpp, most writers) reads 3.0e1 and 1e-3 as floats; PyYAML's 1.1 as strings."""
+    path = write(tmp_path, base())
+    path.write_text(path.read_text().replace("fps: 30.0", "fps: 3.0e1"))
+    assert drive.load(path).fps == 30.0
 
 
 @pytest.mark.parametrize("text, words", [(None, "no such truth file"), ("{ 'fps':", "malformed truth"),

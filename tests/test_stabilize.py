@@ -152,6 +152,18 @@ def test_moving_camera_is_tracked_to_a_tenth_of_a_pixel(moving):
     assert np.hypot(*(np.array(q.corner_px) - corner_px(Ht[-1]))) < 1.0
 
 
+@pytest.mark.parametrize("factor", [-1.0, -0.5, 5e-5, 1e-6, 1000.0])
+def test_a_first_homography_at_any_scale_or_sign_is_the_same_homography(moving, factor):
+    """ground ~ H @ [u, v, 1] is homogeneous: -H (every frame was LOST: the sign of w in front of the
+    camera flipped after the first frame) and 5e-5 H (refused as singular) track as H does."""
+    frames, Ht = moving
+    _, ref = run(frames[:20], Ht)
+    _, res = run(frames[:20], Ht, H0=factor * Ht[0])
+    assert all(r.valid for r in res)
+    for a, b in zip(ref, res):
+        np.testing.assert_allclose(b.H / b.H[2, 2], a.H / a.H[2, 2], rtol=1e-6, atol=1e-9)
+
+
 def test_keyframe_upkeep_can_wait_until_after_the_result_is_used(moving):
     """`maintain` (topping up features, new keyframes) may run after the frame's result was used or
     be left to the next `update`: the homographies are the same to the bit either way."""

@@ -63,9 +63,16 @@ def is_bag(path: Path) -> bool:
     return path.suffix.lower() in BAG_SUFFIXES or (path.is_dir() and (path / "metadata.yaml").exists())
 
 
+def _numbers(value: Any) -> bool:
+    """``value`` is numbers only, at any depth of lists (not "1.0", not true: fps refuses those too)."""
+    if isinstance(value, list):
+        return all(_numbers(v) for v in value)
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
 def _matrix(value: Any, shape: tuple[int, int], file: Path, key: str) -> np.ndarray:
     try:
-        m = np.asarray(value, dtype=np.float64)
+        m = np.asarray(value, dtype=np.float64) if _numbers(value) else None
     except (TypeError, ValueError):
         m = None
     if m is None or m.shape != shape or not np.all(np.isfinite(m)):
@@ -80,7 +87,12 @@ def load(path: str | Path) -> Drive:
     if not path.is_file():
         raise DriveFormatError("no such drive file", file=path)
     try:
-        doc = yamlio.safe_load(path.read_text())
+        doc = yamlio.safe_load(path.read_text(encoding="utf-8"))
+    except UnicodeDecodeError as exc:
+        raise DriveFormatError(f"not UTF-8 text (byte 0x{exc.object[exc.start]:02x} at offset {exc.start})",
+                               file=path, expected="a YAML file in UTF-8") from None
+    except OSError as exc:
+        raise DriveFormatError(f"cannot read it: {exc.strerror or exc}", file=path) from None
     except yaml.YAMLError as exc:
         raise DriveFormatError(f"not valid YAML: {exc}", file=path) from None
     if not isinstance(doc, dict):

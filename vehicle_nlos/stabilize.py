@@ -210,7 +210,7 @@ from vehicle_nlos import msgs
 from vehicle_nlos.corner_anchor import (AnchorFilter, ground_jacobian, jacobian_entries, measure_corner,
                                         vertical_direction)
 from vehicle_nlos.errors import GeometryError, ParameterError
-from vehicle_nlos.geometry import block_for
+from vehicle_nlos.geometry import block_for, is_singular
 from vehicle_nlos.stats import median
 
 StabState = msgs.StabState
@@ -439,8 +439,14 @@ class Stabilizer:
     def __init__(self, H0: np.ndarray, image_shape: tuple[int, ...], config: StabConfig | None = None) -> None:
         self.cfg = cfg = config or StabConfig()
         H0 = np.asarray(H0, dtype=np.float64).reshape(3, 3)
-        if not np.all(np.isfinite(H0)) or abs(np.linalg.det(H0)) < 1e-15:
+        if not np.all(np.isfinite(H0)) or is_singular(H0):
             raise GeometryError("image_to_ground is singular or not finite")
+        if H0[2, 2] == 0.0:
+            raise GeometryError("image_to_ground puts pixel (0, 0) on the horizon (H[2][2] = 0): it cannot be "
+                                "normalised as the stabiliser's homographies are")
+        # a homography is known up to scale and sign (-H is H): every tracked one is given H[2][2] = 1, so the
+        # first is too, or the sign of w in front of the camera would flip after the first frame
+        H0 = H0 / H0[2, 2]
         self.shape = (int(image_shape[0]), int(image_shape[1]))
         h, w = self.shape
         # processing px / full px, halved while wider than max_width (the half image is made anyway)
