@@ -455,6 +455,43 @@ def test_a_truncated_recording_is_warned_about_and_ends_blind(tmp_path, caplog):
 
 
 
+def _set_display_matrix(path: Path, degrees: int) -> None:
+    """Rewrite the (version 0) track header's matrix of an mp4: what a phone writes for a turned camera."""
+    import struct
+
+    data = bytearray(path.read_bytes())
+    at = data.find(b"tkhd") + 4 + 4 + 4 * 5 + 8 + 8  # past version/flags, times, track, durations, layer...
+    width, height = (v >> 16 for v in struct.unpack(">II", data[at + 36: at + 44]))
+    one, minus = 0x00010000, 0xFFFF0000
+    matrix = {90: [0, one, 0, minus, 0, 0, height << 16, 0, 0x40000000],
+              180: [minus, 0, 0, 0, minus, 0, width << 16, height << 16, 0x40000000]}[degrees]
+    data[at: at + 36] = struct.pack(">9I", *matrix)
+    path.write_bytes(bytes(data))
+
+
+@pytest.mark.parametrize("degrees", [90, 180])
+def test_a_video_with_a_display_rotation_is_decoded_as_opencv_shows_it(tmp_path, degrees):
+    """drive-format.md: "whatever OpenCV's bundled FFmpeg decodes", and H is for the first frame as decoded:
+    OpenCV applies the display matrix; the frames were taken as stored (a drive turned on its side)."""
+    from vehicle_nlos.camera.video import VideoSource
+    from vehicle_nlos.camera.writers import pattern_frames, write_video
+
+    path = write_video(tmp_path / "v.mp4", pattern_frames(6), 30.0, "h264")
+    _set_display_matrix(path, degrees)
+    cap = cv2.VideoCapture(str(path))
+    shown = []
+    while (got := cap.read())[0]:
+        shown.append(cv2.cvtColor(got[1], cv2.COLOR_BGR2GRAY))
+    with VideoSource(path, fps=30.0) as src:
+        frames = [f.image for f in iter(src.read, None)]
+    assert len(frames) == len(shown) == 6 and frames[0].shape == shown[0].shape == ((160, 96) if degrees == 90
+                                                                                   else (96, 160))
+    def z(a):  # PyAV's mono8 is the stored luma (limited range), OpenCV's grey comes from full-range BGR
+        return (a - a.mean()) / a.std()
+
+    assert all(np.abs(z(a.astype(float)) - z(b.astype(float))).mean() < 0.1 for a, b in zip(frames, shown))
+
+
 def test_a_run_of_invalid_frames_is_one_warning_and_a_count(caplog):
     """A damaged stretch (a broken GOP) logged a warning per frame (77 lines); now the first says
     why and the end of the run says how many."""

@@ -16,7 +16,9 @@ wrong frame. ``err_detect`` is passed to FFmpeg; the default includes
 could conceal it (MJPG). Frames predicted from a damaged one are invalid up
 to the next key frame (mp4v, FFV1 and H.264 with GOPs propagate damage
 silently otherwise). Files PyAV cannot open are tried with OpenCV's FFmpeg
-(no per-frame error detail there).
+(no per-frame error detail there). A frame's display matrix (a phone held
+upright stores its video sideways and says so) is applied, as OpenCV does by
+default: the drive's ``image_to_ground`` is for the frame as shown.
 """
 
 from __future__ import annotations
@@ -197,13 +199,17 @@ class VideoSource(Source):
         return Frame(None, stamp, seq, dropped, reason, missing=True)
 
     def _pyav_image(self, vf) -> np.ndarray:
-        if self.encoding == "bgr8":  # padded rows come back as a strided view: make it one block
-            return np.ascontiguousarray(vf.to_ndarray(format="bgr24"))
-        if vf.format.name in _PLANAR_Y:
+        if self.encoding == "bgr8":
+            image = vf.to_ndarray(format="bgr24")
+        elif vf.format.name in _PLANAR_Y:
             plane = vf.planes[0]
-            y = np.frombuffer(plane, np.uint8).reshape(vf.height, plane.line_size)
-            return np.ascontiguousarray(y[:, : vf.width])  # a copy only if rows are padded
-        return np.ascontiguousarray(vf.to_ndarray(format="gray"))
+            image = np.frombuffer(plane, np.uint8).reshape(vf.height, plane.line_size)[:, : vf.width]
+        else:
+            image = vf.to_ndarray(format="gray")
+        turns = round(vf.rotation / 90) % 4  # the display matrix (a phone's portrait video), as OpenCV applies it
+        if turns:
+            image = np.rot90(image, turns)
+        return np.ascontiguousarray(image)  # padded rows come back as a strided view: a copy only then
 
     # ---------------------------------------------------------------- OpenCV
 
