@@ -104,6 +104,18 @@ def test_a_container_rate_that_contradicts_fps_is_reported_and_frames_are_counte
     assert any("container says 25.000 fps" in r.getMessage() for r in caplog.records)
 
 
+def test_a_late_timestamp_is_jitter_not_a_lost_frame():
+    """Frame k is at k / fps: one container time 0.6 of a period late was taken for the next slot, a
+    phantom drop that shifted every later frame by 1 / fps; a frame a whole period late is a drop."""
+    from vehicle_nlos.camera.base import NominalClock
+
+    clock = NominalClock(30.0)
+    times = [k / 30 for k in range(10)] + [10.6 / 30] + [k / 30 for k in range(11, 20)] + [21 / 30]
+    out = [clock.next(t) for t in times]
+    assert [seq for seq, _, _ in out] == [*range(20), 21] and [d for _, _, d in out] == [0] * 20 + [1]
+    assert out[19][1] == 19 / 30
+
+
 def test_frames_missing_from_the_file_are_counted_as_dropped(tmp_path, frames):
     path = tmp_path / "gap.mp4"
     with av.open(str(path), "w") as c:

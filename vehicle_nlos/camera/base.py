@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import abc
 import logging
+import math
 import threading
 import time
 from dataclasses import dataclass
@@ -158,8 +159,8 @@ class NominalClock:
     """Frame numbers and stamps of a file from its timestamps, with gaps counted as drops.
 
     With ``clock="fps"`` frame k is at ``k / fps`` (drive-format.md) and k comes
-    from the container time rounded to the nominal period, so a missing frame
-    still shows up as a gap; with ``clock="container"`` the stamp is the
+    from the container time in nominal periods (up to 3/4 of one late still the
+    next frame), so a missing frame still shows up as a gap; with ``clock="container"`` the stamp is the
     container time itself (variable frame rate). Either way the first frame is
     at 0 s and frame numbers strictly increase.
     """
@@ -184,7 +185,9 @@ class NominalClock:
             if self._t0 is None:
                 self._t0 = t
             rel = t - self._t0
-            k = max(round(rel * self.fps), self._last + 1)
+            # a frame up to 3/4 of a period late is timing jitter, not a lost frame before it (rounding
+            # took a frame 0.6 late for the next slot and shifted every later frame by one)
+            k = max(math.floor(rel * self.fps + 0.25), self._last + 1)
             stamp = k / self.fps if self.clock == "fps" else rel
         dropped = k - self._last - 1
         self._last = k
