@@ -22,7 +22,7 @@ from vehicle_nlos import drive as drive_format
 from vehicle_nlos.camera import SOURCES, DeviceLost, Frame, Source, source_from_config
 from vehicle_nlos.camera.base import Backoff
 from vehicle_nlos.camera.readahead import ReadAhead
-from vehicle_nlos.errors import SourceError
+from vehicle_nlos.errors import DriveFormatError, SourceError
 from vehicle_nlos.msgs import Fault, Image
 from vehicle_nlos.runtime import Param, SourceNode
 
@@ -88,7 +88,12 @@ class CameraIngest(SourceNode):
                 self.drive_size = (cam.width, cam.height)
         if self.live and self.param("wait_for_device"):
             return  # opened by poll, in this node's thread: a device search (DepthAI: ~10 s) holds up nothing else
-        self.source.open()
+        try:
+            self.source.open()
+        except SourceError as exc:  # a drive's frames that cannot be read: the drive file and its key
+            if not self.param("drive"):
+                raise
+            raise DriveFormatError(str(exc), file=self.param("drive"), key=exc.key or "video") from None
 
     def poll(self) -> bool:
         if not self.source.is_open:

@@ -327,8 +327,9 @@ def test_bag_errors_are_clear(tmp_path, frames):
     with pytest.raises(SourceError, match="not a readable bag"):
         source_for_path(bag, topic="/camera/image_raw").open()
     good = write_bag(tmp_path / "good", frames[:3], FPS, storage="sqlite3")
-    with pytest.raises(SourceError, match=r"no topic '/front/image'.*image topics: /camera/image_raw"):
+    with pytest.raises(SourceError, match=r"no topic '/front/image'.*image topics: /camera/image_raw") as err:
         source_for_path(good, topic="/front/image").open()
+    assert err.value.key == "topic"  # a drive's error names its topic: key, not its video:
     with pytest.raises(SourceError, match="needs the image topic"):
         source_for_path(good)
 

@@ -87,6 +87,19 @@ def test_bad_drive_is_one_clear_line(tmp_path: Path, capsys) -> None:
     assert len(err.splitlines()) == 1 and str(bad) in err and "corner.image_to_ground" in err
 
 
+def test_unreadable_frames_name_the_drive_and_its_key(tmp_path: Path, capsys) -> None:
+    """The drive's video (or bag topic) cannot be read: the error names the drive.yaml and the key to fix,
+    not only the media file."""
+    (tmp_path / "junk.mp4").write_bytes(b"\0" * 4096)
+    doc = yaml.safe_load(DRIVE.read_text())
+    doc["video"] = "junk.mp4"
+    bad = tmp_path / "drive.yaml"
+    bad.write_text(yaml.safe_dump(doc))
+    assert main(["replay", str(bad)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and f"{bad}, key 'video'" in err and "junk.mp4" in err
+
+
 @pytest.mark.parametrize("args, words", [
     (["--start", "1e9"], ["'start'", "no frame to replay from", "300 frames"]),  # past the end: once exit 0, silent
     (["--start", "nan"], ["start", "finite"]),

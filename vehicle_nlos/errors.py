@@ -50,7 +50,13 @@ class TopicError(NlosError):
 
 
 class SourceError(NlosError):
-    """A camera source cannot be opened (missing file, no device, unreadable bag)."""
+    """A camera source cannot be opened (missing file, no device, unreadable bag).
+
+    ``key`` names the drive.yaml key to blame when the source came from one (None: ``video``)."""
+
+    def __init__(self, message: str, *, key: str | None = None) -> None:
+        super().__init__(message)
+        self.key = key
 
 
 class GeometryError(NlosError):

@@ -114,12 +114,12 @@ class BagSource(Source):
             images = sorted({c.topic for c in reader.connections if c.msgtype in (IMAGE, COMPRESSED)})
             reader.close()
             raise SourceError(f"{self.path}: no topic {self.topic!r} in the bag "
-                              f"(image topics: {', '.join(images) or 'none'})")
+                              f"(image topics: {', '.join(images) or 'none'})", key="topic")
         bad = [c.msgtype for c in conns if c.msgtype not in (IMAGE, COMPRESSED)]
         if bad:
             reader.close()
             raise SourceError(f"{self.path}: topic {self.topic!r} has type {bad[0]} "
-                              f"(expected {IMAGE} or {COMPRESSED})")
+                              f"(expected {IMAGE} or {COMPRESSED})", key="topic")
         self._reader = reader
         self._frames = self._iter(reader, conns)
 

@@ -47,8 +47,8 @@ class ImageFolderSource(Source):
         self._files = sorted((p for p in self.path.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES),
                              key=lambda p: p.name)
         if not self._files:
-            raise SourceError(f"{self.path}: the folder holds no images "
-                              f"(expected files ending in {', '.join(sorted(IMAGE_SUFFIXES))})")
+            raise SourceError(f"{self.path}: the folder holds no images (expected files ending in "
+                              f"{', '.join(sorted(IMAGE_SUFFIXES))}; a rosbag2 folder needs its metadata.yaml)")
         self._k = 0
         self._probed = {k: cv2.imread(str(f), self._flag) for k, f in enumerate(self._files[:SIZE_PROBE])}
         shapes = [im.shape for im in self._probed.values() if im is not None]
