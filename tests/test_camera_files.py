@@ -297,6 +297,11 @@ def test_image_message_encodings(frames):
     g16 = g.astype(np.uint16) << 8 | 0x5A
     assert np.array_equal(decode_image(_image_msg("mono16", g16.astype("<u2")), "mono8"), g)
     assert np.array_equal(decode_image(_image_msg("16UC1", g16.astype(">u2"), bigendian=1), "mono8"), g)
+    bgr16 = bgr.astype(np.uint16) << 8 | 0x33  # 16-bit colour (was unsupported: every frame invalid)
+    assert np.array_equal(decode_image(_image_msg("bgr16", bgr16.astype("<u2")), "bgr8"), bgr)
+    assert np.array_equal(decode_image(_image_msg("rgb16", bgr16[..., ::-1].astype(">u2"), bigendian=1), "mono8"), g)
+    rgba16 = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGBA).astype(np.uint16) << 8
+    assert np.array_equal(decode_image(_image_msg("rgba16", rgba16.astype("<u2")), "bgr8"), bgr)
     # Bayer RGGB mosaic of the frame: demosaicked back close to the original
     mosaic = np.zeros((H, W), np.uint8)
     mosaic[0::2, 0::2] = bgr[0::2, 0::2, 2]

@@ -34,6 +34,12 @@ _ENCODINGS: dict[str, tuple[int, int, int | None, int | None]] = {
     "bgra8": (4, 1, cv2.COLOR_BGRA2BGR, cv2.COLOR_BGRA2GRAY),
     "8UC4": (4, 1, cv2.COLOR_BGRA2BGR, cv2.COLOR_BGRA2GRAY),
     "rgba8": (4, 1, cv2.COLOR_RGBA2BGR, cv2.COLOR_RGBA2GRAY),
+    "bgr16": (3, 2, None, cv2.COLOR_BGR2GRAY),  # 16-bit colour: the top 8 bits, as mono16
+    "16UC3": (3, 2, None, cv2.COLOR_BGR2GRAY),
+    "rgb16": (3, 2, cv2.COLOR_RGB2BGR, cv2.COLOR_RGB2GRAY),
+    "bgra16": (4, 2, cv2.COLOR_BGRA2BGR, cv2.COLOR_BGRA2GRAY),
+    "16UC4": (4, 2, cv2.COLOR_BGRA2BGR, cv2.COLOR_BGRA2GRAY),
+    "rgba16": (4, 2, cv2.COLOR_RGBA2BGR, cv2.COLOR_RGBA2GRAY),
     # OpenCV names Bayer patterns by the second row (as cv_bridge maps them)
     "bayer_rggb8": (1, 1, cv2.COLOR_BayerBG2BGR, cv2.COLOR_BayerBG2GRAY),
     "bayer_bggr8": (1, 1, cv2.COLOR_BayerRG2BGR, cv2.COLOR_BayerRG2GRAY),
