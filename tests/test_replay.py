@@ -188,6 +188,30 @@ def test_damaged_frames_are_survived_reported_and_unavailable(tmp_path: Path) ->
     assert all(v == "UNAVAILABLE" for t, v in levels.items() if 70 / 30 <= t <= 72 / 30)
 
 
+def test_a_failed_replay_into_a_used_folder_leaves_no_mix_of_two_runs(tmp_path: Path, capsys) -> None:
+    """--out of an earlier run: a drive whose frames cannot be opened fails before anything there is
+    touched (its recording.mcap was emptied); one whose frames are all unreadable replays, says so with
+    exit status 2, and leaves no overlay.png of the earlier run beside its own outputs."""
+    out = tmp_path / "out"
+    assert main(["replay", str(DRIVE), "--out", str(out), "--duration", "1"]) == 0
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    junk = tmp_path / "junk"
+    junk.mkdir()
+    (junk / "v.mp4").write_bytes(b"\0" * 4096)
+    doc = yaml.safe_load(DRIVE.read_text())
+    (junk / "drive.yaml").write_text(yaml.safe_dump({**doc, "video": "v.mp4"}))
+    assert main(["replay", str(junk / "drive.yaml"), "--out", str(out)]) == 2
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+    (tmp_path / "blind").mkdir()
+    blind = _image_drive(tmp_path / "blind", 20, {k: "garbage" for k in range(20)})
+    capsys.readouterr()
+    assert main(["replay", str(blind), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "none of its 20 frames could be decoded" in err and f"{blind}, key 'video'" in err
+    assert "overlay.png" in before and not (out / "overlay.png").exists()
+    assert (out / "alerts.csv").read_bytes() != before["alerts.csv"]  # this run's, all UNAVAILABLE
+
+
 def test_a_recording_that_ends_early_says_unavailable_to_its_end(tmp_path: Path) -> None:
     """A video cut short (a recorder that stopped, a full disk): the frames end at ~2 s of a container
     that says 10 s. The camera was blind from there, so the log goes on to the container's end with

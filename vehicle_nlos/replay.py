@@ -49,6 +49,7 @@ class ReplayResult:
 
     drive: drive_format.Drive
     frames: int = 0
+    decoded: int = 0  # frames the camera could give (the others were invalid: damaged, unreadable)
     wall_s: float = 0.0
     drive_s: float = 0.0
     detections: list[msgs.Detection] = field(default_factory=list)
@@ -93,6 +94,7 @@ class _FrameCounter:
     on a moving drive that is not the drive's own first-frame homography)."""
 
     n: int = 0
+    valid: int = 0
     first_stamp: float | None = None
     last_stamp: float = 0.0
     latest: msgs.Image | None = None
@@ -100,6 +102,7 @@ class _FrameCounter:
 
     def __call__(self, msg: msgs.Image) -> None:
         self.n += 1
+        self.valid += msg.valid
         if self.first_stamp is None:
             self.first_stamp = msg.stamp
         self.last_stamp = msg.stamp
@@ -166,12 +169,17 @@ def replay(drive_path: str | Path, *, can_log: str | Path | None = None, out: st
     result = ReplayResult(drive=d)
     executor.subscribe("/nlos/detection", result.detections.append)
     executor.subscribe("/nlos/profile", result.profiles.append)
+    executor.start()  # the nodes' set-up (the drive's frames opened) before anything is written into --out
     recording = None
     if out_dir:
         from vehicle_nlos.record import Recording
 
-        recording = Recording(out_dir / "recording.mcap", background=True,  # encodes on the second core
-                              camera_k=d.camera.K)
+        try:
+            recording = Recording(out_dir / "recording.mcap", background=True,  # encodes on the second core
+                                  camera_k=d.camera.K)
+        except BaseException:
+            executor.stop()
+            raise
         for name, topic in topics.TOPICS.items():
             if topic.logged:
                 executor.subscribe("/" + name, lambda m, t="/" + name: recording.message(t, m))
@@ -187,7 +195,6 @@ def replay(drive_path: str | Path, *, can_log: str | Path | None = None, out: st
     drawn = 0
     wall0 = time.perf_counter()
     try:
-        executor.start()
         while executor.step():
             if realtime and frames.first_stamp is not None:
                 lag = (frames.last_stamp - frames.first_stamp) - (time.perf_counter() - wall0)
@@ -204,7 +211,7 @@ def replay(drive_path: str | Path, *, can_log: str | Path | None = None, out: st
         if bar:
             bar(frames.n, frames.n)
             bar.close()
-    result.frames = frames.n
+    result.frames, result.decoded = frames.n, frames.valid
     if not frames.n:
         raise ConfigError(f"no frame to replay from {start} s on" if start else "the drive has no frames",
                           file=d.path, key="start" if start else "video",
@@ -240,6 +247,10 @@ def write_outputs(result: ReplayResult, out_dir: Path, first: tuple[msgs.Image, 
         image, patch = first
         region = geometry.Region(*patch.rho_range) if patch.rho_range else geometry.Region()
         cv2.imwrite(str(out_dir / "overlay.png"), overlay.draw(image.image, patch.H, region))
+    made = {"overlay.png": first is not None, "profiles.npz": bool(result.profiles),
+            "spacetime.png": bool(result.profiles)}
+    for name in (n for n, ok in made.items() if not ok):  # not left from an earlier run beside this one's
+        (out_dir / name).unlink(missing_ok=True)
     if not result.profiles:
         return
     t = np.array([p.stamp for p in result.profiles])
@@ -276,4 +287,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"outputs in {args.out}/: recording.mcap (open in Foxglove), spacetime.png, overlay.png, alerts.csv")
     if args.can_log:
         print(f"CAN log: {args.can_log} (decode with `vehicle-nlos listen --log {args.can_log}`)")
+    if not result.decoded:  # replayed, all UNAVAILABLE, outputs written: but the drive is not what it should be
+        raise ConfigError(f"none of its {result.frames} frames could be decoded (the warnings above say why)",
+                          file=result.drive.path, key="video", expected="frames the camera sources can read")
     return 0
