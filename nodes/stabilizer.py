@@ -24,7 +24,7 @@ import numpy as np
 from vehicle_nlos import drive as drive_format
 from vehicle_nlos import msgs
 from vehicle_nlos.camera import source_for_drive
-from vehicle_nlos.errors import GeometryError, ParameterError
+from vehicle_nlos.errors import DriveFormatError, GeometryError, ParameterError
 from vehicle_nlos.geometry import GroundSampler, Region, as_homography, block_for
 from vehicle_nlos.ground_raster import TEXEL_RANGE_M, GroundRaster
 from vehicle_nlos.runtime import Node, Param
@@ -182,6 +182,13 @@ class Stabilizer(Node):
                 block = block_for(shape[1], self.param("sample_max_width"))
                 self.sampler = GroundSampler(self.region, shape, self.H0, block=block)
         except GeometryError as exc:
+            if not self.executor_live:  # a replay of a drive that cannot show its corner: the drive is wrong
+                if self.param("image_to_ground"):
+                    raise self.param_error("image_to_ground", f"the observation region is not in the first frame: "
+                                           f"{exc}", "a homography under which it is") from None
+                raise DriveFormatError(f"the observation region is not in the first frame: {exc}",
+                                       file=self.param("drive"), key="corner.image_to_ground") from None
+            # live, the graph goes on saying UNAVAILABLE (a camera knocked out of place still has a heartbeat)
             self.log.error("observation region unusable, every ground patch is invalid: %s", exc)
         if self.process is not None:
             self.process.setup(self.H0, shape, self.config, self.sampler)

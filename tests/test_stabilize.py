@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import functools
 import math
+import time
 from pathlib import Path
 
 import cv2
@@ -580,6 +581,37 @@ def test_node_needs_a_first_homography():
     ex.add_node(Node("stabilizer", params={"image_to_ground": [1.0, 2.0]}))
     with pytest.raises(ParameterError, match="9 finite numbers"):
         ex.start()
+
+
+def test_a_first_homography_that_misses_the_region_fails_a_replay_and_blinds_a_live_graph(moving):
+    """A replay of a drive whose image_to_ground does not show the region is refused, naming the key
+    (it ran on, 100% UNAVAILABLE, exit 0); live, the graph goes on with invalid patches (UNAVAILABLE
+    on the bus) and says why in the log: a knocked camera must not silence the heartbeat."""
+    from vehicle_nlos.nodes.stabilizer import Stabilizer as Node
+    from vehicle_nlos.runtime import DeterministicExecutor, ThreadedExecutor
+
+    frames, Ht = moving
+    away = np.array([[1.0, 0, 0], [0, 1.0, 0], [0, 0, 1.0]]) @ Ht[0] @ np.array([[1, 0, 5000.0], [0, 1, 0], [0, 0, 1]])
+    image = msgs.Image(stamp=0.0, seq=0, image=frames[0], encoding="mono8")
+    ex = DeterministicExecutor()
+    ex.add_node(Node("stabilizer", params={"image_to_ground": away.ravel().tolist(), "tracker_process": False}))
+    ex.start()
+    with pytest.raises(ParameterError, match="image_to_ground.*not in the first frame"):
+        ex.publish("camera/image_raw", image)
+    ex.stop()
+    live = ThreadedExecutor()
+    seen: list[msgs.GroundPatch] = []
+    live.subscribe("/ground/patch", seen.append)
+    live.add_node(Node("stabilizer", params={"image_to_ground": away.ravel().tolist()}))
+    live.start()
+    try:
+        live.publish("camera/image_raw", image)
+        deadline = time.monotonic() + 10
+        while not seen and time.monotonic() < deadline:
+            time.sleep(0.01)
+    finally:
+        live.shutdown()
+    assert seen and not seen[0].valid
 
 
 def test_node_refuses_a_texel_too_fine_to_sample_at_start():
