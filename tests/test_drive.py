@@ -121,6 +121,26 @@ def test_not_yaml_and_not_mapping(tmp_path: Path) -> None:
     assert str(path) in str(err.value)
 
 
+def test_a_key_given_twice_is_refused_on_one_line(tmp_path: Path) -> None:
+    """fps: 30 then fps: 15 replayed at 15 frames/s without a word; YAML 1.2 forbids it."""
+    path = write(tmp_path, base())
+    path.write_text(path.read_text() + "fps: 15.0\n")
+    with pytest.raises(DriveFormatError, match="found key 'fps' twice at line") as err:
+        drive.load(path)
+    assert str(path) in str(err.value) and "\n" not in str(err.value)
+
+
+def test_an_image_folder_with_a_metadata_yaml_of_its_own_is_not_a_bag(tmp_path: Path) -> None:
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    (folder / "metadata.yaml").write_text("camera: front\n")
+    (folder / "000.png").write_bytes(b"\0")
+    assert not drive.is_bag(folder)
+    (folder / "000.png").unlink()
+    (folder / "bag_0.mcap").write_bytes(b"\0")
+    assert drive.is_bag(folder)
+
+
 def test_yaml_1_2_floats_are_numbers(tmp_path: Path) -> None:
     """YAML 1.2 (ROS 2's yaml-cpp, most writers) reads 3.0e1 and 1e-3 as floats; PyYAML's 1.1 as strings."""
     path = write(tmp_path, base())

@@ -59,8 +59,17 @@ class Drive:
 
 
 def is_bag(path: Path) -> bool:
-    """A rosbag2 folder (has metadata.yaml), an MCAP file, a .db3 or a ROS 1 .bag."""
-    return path.suffix.lower() in BAG_SUFFIXES or (path.is_dir() and (path / "metadata.yaml").exists())
+    """A rosbag2 folder (its metadata.yaml, and no images beside it), an MCAP file, a .db3 or a ROS 1 .bag.
+
+    A folder of images that also holds a metadata.yaml of its own (a dataset's) is an image folder."""
+    if path.suffix.lower() in BAG_SUFFIXES:
+        return True
+    if not (path.is_dir() and (path / "metadata.yaml").exists()):
+        return False
+    from vehicle_nlos.camera.images import IMAGE_SUFFIXES
+
+    names = [p.suffix.lower() for p in path.iterdir()]
+    return any(n in BAG_SUFFIXES for n in names) or not any(n in IMAGE_SUFFIXES for n in names)
 
 
 def _numbers(value: Any) -> bool:
@@ -87,14 +96,14 @@ def load(path: str | Path) -> Drive:
     if not path.is_file():
         raise DriveFormatError("no such drive file", file=path)
     try:
-        doc = yamlio.safe_load(path.read_text(encoding="utf-8"))
+        doc = yamlio.safe_load(path.read_text(encoding="utf-8"), unique_keys=True)  # fps: 30 ... fps: 15
     except UnicodeDecodeError as exc:
         raise DriveFormatError(f"not UTF-8 text (byte 0x{exc.object[exc.start]:02x} at offset {exc.start})",
                                file=path, expected="a YAML file in UTF-8") from None
     except OSError as exc:
         raise DriveFormatError(f"cannot read it: {exc.strerror or exc}", file=path) from None
     except yaml.YAMLError as exc:
-        raise DriveFormatError(f"not valid YAML: {exc}", file=path) from None
+        raise DriveFormatError(f"not valid YAML: {yamlio.where(exc)}", file=path) from None
     if not isinstance(doc, dict):
         raise DriveFormatError("top level is not a mapping", file=path, expected="format, video, fps, corner")
     for key in ("format", "video", "corner"):

@@ -271,10 +271,5 @@ def read_yaml(path: Path, error: type[ConfigError], what: str) -> Any:
     except UnicodeDecodeError:
         raise error("not a text file", file=path, expected=f"a YAML {what}") from None
     except yaml.YAMLError as exc:
-        raise error(f"not valid YAML: {_yaml_where(exc)}", file=path) from None
+        raise error(f"not valid YAML: {yamlio.where(exc)}", file=path) from None
 
-
-def _yaml_where(exc: yaml.YAMLError) -> str:
-    mark = getattr(exc, "problem_mark", None)
-    problem = getattr(exc, "problem", None) or str(exc).splitlines()[0]
-    return f"{problem} at line {mark.line + 1}, column {mark.column + 1}" if mark else problem
