@@ -219,7 +219,7 @@ def test_a_stray_first_image_of_another_size_is_the_one_invalid_frame(tmp_path, 
 
 # ---------------------------------------------------------------- bags
 
-BAGS = {"sqlite3": "bag2_sqlite", "mcap": "bag2_mcap", "ros1": "bag1.bag"}
+BAGS = {"sqlite3": "bag2_sqlite", "mcap": "bag2_mcap", "ros1": "bag1.bag", "ros1_mcap": "bag1.mcap"}
 
 
 @pytest.mark.parametrize("compressed", [False, True], ids=["Image", "CompressedImage"])

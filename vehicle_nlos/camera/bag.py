@@ -1,4 +1,6 @@
-"""ROS bags through rosbags' `AnyReader`: rosbag2 (sqlite3 or MCAP) and ROS 1 bags.
+"""ROS bags through rosbags' `AnyReader`: rosbag2 (sqlite3 or MCAP) and ROS 1 bags; an MCAP file of
+ROS 1 messages (what ``mcap convert`` makes of a ROS 1 bag, which `AnyReader` refuses) through the
+mcap reader and rosbags' ROS 1 deserialiser.
 
 The image topic carries ``sensor_msgs/Image`` (the common encodings below) or
 ``sensor_msgs/CompressedImage`` (anything OpenCV's imdecode reads). Stamps are
@@ -11,6 +13,7 @@ frame, not the end of the bag.
 from __future__ import annotations
 
 from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -83,6 +86,62 @@ def decode_compressed(msg: object, encoding: str) -> np.ndarray:
     return img
 
 
+@dataclass(frozen=True)
+class _Channel:
+    id: int
+    topic: str
+    msgtype: str  # as rosbags names it: sensor_msgs/msg/Image
+
+
+class _Ros1Mcap:
+    """An MCAP file of ROS 1 messages (profile ``ros1``) with the few `AnyReader` calls `BagSource` makes."""
+
+    def __init__(self, path: Path, typestore) -> None:
+        from mcap.reader import make_reader
+
+        self._file = path.open("rb")
+        self._reader = make_reader(self._file)
+        self._store = typestore
+        summary = self._reader.get_summary()
+        if summary is None:
+            self._file.close()
+            raise ValueError("the MCAP file has no summary section")
+        self.connections = [_Channel(c.id, c.topic, _ros2_name(summary.schemas[c.schema_id].name))
+                            for c in summary.channels.values() if c.message_encoding == "ros1"]
+
+    @staticmethod
+    def holds(path: Path) -> bool:
+        """``path`` is an MCAP file whose header says ROS 1."""
+        if not path.is_file() or path.suffix.lower() != ".mcap":
+            return False
+        from mcap.reader import make_reader
+
+        with path.open("rb") as f:
+            try:
+                return make_reader(f).get_header().profile == "ros1"
+            except Exception:  # noqa: BLE001 - not an MCAP rosbags could read either: it says why
+                return False
+
+    def messages(self, connections: list[_Channel]) -> Iterator[tuple[_Channel, int, bytes]]:
+        by_id = {c.id: c for c in connections}
+        for _, channel, message in self._reader.iter_messages(topics=[c.topic for c in connections],
+                                                              log_time_order=True):
+            if channel.id in by_id:
+                yield by_id[channel.id], message.log_time, message.data
+
+    def deserialize(self, raw: bytes, msgtype: str) -> object:
+        return self._store.deserialize_ros1(raw, msgtype)
+
+    def close(self) -> None:
+        self._file.close()
+
+
+def _ros2_name(ros1_name: str) -> str:
+    """sensor_msgs/Image -> sensor_msgs/msg/Image, the typestores' names."""
+    package, _, name = ros1_name.partition("/")
+    return ros1_name if "/msg/" in ros1_name else f"{package}/msg/{name}"
+
+
 class BagSource(Source):
     """The image topic of a rosbag2 folder, an .mcap / .db3 file or a ROS 1 .bag."""
 
@@ -111,8 +170,11 @@ class BagSource(Source):
         ros1 = self.path.suffix == ".bag"
         store = get_typestore(Stores.ROS1_NOETIC if ros1 else Stores.ROS2_HUMBLE)
         try:
-            reader = AnyReader([self.path], default_typestore=store)
-            reader.open()
+            if _Ros1Mcap.holds(self.path):  # `mcap convert` of a ROS 1 bag: rosbags reads ROS 2 MCAP only
+                reader = _Ros1Mcap(self.path, get_typestore(Stores.ROS1_NOETIC))
+            else:
+                reader = AnyReader([self.path], default_typestore=store)
+                reader.open()
         except (AnyReaderError, FileNotFoundError, OSError, ValueError, KeyError) as exc:
             raise SourceError(f"{self.path}: not a readable bag: {exc}") from None
         conns = [c for c in reader.connections if c.topic == self.topic]

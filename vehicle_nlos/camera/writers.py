@@ -115,12 +115,13 @@ def write_bag(path: str | Path, frames: Iterable[np.ndarray], fps: float, *, top
               frame_id: str = "camera") -> Path:
     """A bag of sensor_msgs/Image (or CompressedImage, JPEG) with header stamps.
 
-    ``storage``: 'sqlite3' or 'mcap' (a rosbag2 folder) or 'ros1' (a .bag file).
+    ``storage``: 'sqlite3' or 'mcap' (a rosbag2 folder), 'ros1' (a .bag file) or 'ros1_mcap' (an MCAP
+    file of ROS 1 messages, as ``mcap convert`` makes of a .bag).
     """
     from rosbags.typesys import Stores, get_typestore
 
     path = Path(path)
-    ros1 = storage == "ros1"
+    ros1 = storage in ("ros1", "ros1_mcap")
     store = get_typestore(Stores.ROS1_NOETIC if ros1 else Stores.ROS2_HUMBLE)
     T = store.types
     msgtype = "sensor_msgs/msg/CompressedImage" if compressed else "sensor_msgs/msg/Image"
@@ -140,6 +141,20 @@ def write_bag(path: str | Path, frames: Iterable[np.ndarray], fps: float, *, top
         return T[msgtype](header=header, height=f.shape[0], width=f.shape[1], encoding=enc, is_bigendian=0,
                           step=f.strides[0], data=f.reshape(-1))
 
+    if storage == "ros1_mcap":
+        from mcap.writer import Writer as McapWriter
+
+        with path.open("wb") as f:
+            writer = McapWriter(f)
+            writer.start(profile="ros1")
+            msgdef, _ = store.generate_msgdef(msgtype)
+            schema = writer.register_schema(msgtype.replace("/msg/", "/"), "ros1msg", msgdef.encode())
+            channel = writer.register_channel(topic, "ros1", schema)
+            for k, frame in enumerate(frames):
+                t = int((start + k / fps) * 1e9)
+                writer.add_message(channel, t, bytes(store.serialize_ros1(message(k, frame), msgtype)), t)
+            writer.finish()
+        return path
     if ros1:
         from rosbags.rosbag1 import Writer as Writer1
 
