@@ -272,6 +272,29 @@ def test_bag_gap_is_dropped_and_bad_message_is_invalid(tmp_path, frames):
     assert np.array_equal(out[5].image, frames[7])
 
 
+def test_a_bag_stamp_out_of_order_does_not_run_drive_time_back(tmp_path, frames):
+    """Header stamps of a publisher that sent frames 4 and 5 out of order: stamps stay increasing
+    (time ran back in alerts.csv, which reads as a new drive downstream)."""
+    from rosbags.rosbag2 import Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    store = get_typestore(Stores.ROS2_HUMBLE)
+    T = store.types
+    path = tmp_path / "jumbled"
+    with Writer(path, version=9) as w:
+        conn = w.add_connection("/cam", "sensor_msgs/msg/Image", typestore=store)
+        for i, k in enumerate([0, 1, 2, 3, 5, 4, 6, 7]):
+            ns = 5_000_000_000 + int(k * 1e9 / FPS)
+            header = T["std_msgs/msg/Header"](stamp=T["builtin_interfaces/msg/Time"](sec=ns // 10**9,
+                                              nanosec=ns % 10**9), frame_id="cam")
+            msg = T["sensor_msgs/msg/Image"](header=header, height=H, width=W, encoding="bgr8", is_bigendian=0,
+                                             step=W * 3, data=frames[k].reshape(-1))
+            w.write(conn, 5_000_000_000 + int(i * 1e9 / FPS), store.serialize_cdr(msg, "sensor_msgs/msg/Image"))
+    out = read_all(source_for_path(path, topic="/cam", fps=FPS, encoding="bgr8"))
+    stamps = [f.stamp for f in out]
+    assert len(out) == 8 and all(b > a for a, b in zip(stamps, stamps[1:]))
+
+
 def _image_msg(encoding: str, data: np.ndarray, step: int | None = None, bigendian: int = 0):
     from rosbags.typesys import Stores, get_typestore
 

@@ -5,8 +5,9 @@ mcap reader and rosbags' ROS 1 deserialiser.
 The image topic carries ``sensor_msgs/Image`` (the common encodings below) or
 ``sensor_msgs/CompressedImage`` (anything OpenCV's imdecode reads). Stamps are
 the message headers' (the bag's log time if a header stamp is zero), shifted
-so that the first frame is at 0 s; a gap of more than 1.5 nominal periods
-counts as dropped frames. A message that cannot be decoded is an invalid
+so that the first frame is at 0 s (a stamp behind the frame before it is taken
+as just after it: drive time never runs back); a gap of more than 1.5 nominal
+periods counts as dropped frames. A message that cannot be decoded is an invalid
 frame, not the end of the bag.
 """
 
@@ -213,6 +214,8 @@ class BagSource(Source):
                 except (AnyReaderError, ValueError, cv2.error, AttributeError) as exc:
                     error = f"undecodable message: {exc}"
                 t0 = t if t0 is None else t0
+                if last is not None and t <= last:  # a header stamp behind the frame before (published out of
+                    t = last + 1  # order): just after it, so that drive time never runs back
                 dropped = 0
                 if period_ns and last is not None and t - last > 1.5 * period_ns:
                     dropped = round((t - last) / period_ns) - 1
