@@ -1,9 +1,10 @@
 # The live graph on the vehicle: an OAK (DepthAI) or V4L2 camera, SocketCAN can0,
-# on the threaded executor:  vehicle-nlos launch launch/vehicle.launch.yaml camera:=v4l2 device:=/dev/video0
+# on the threaded executor:
+#   vehicle-nlos launch launch/vehicle.launch.yaml camera:=v4l2 device:=/dev/video0 calibration:=cal.yaml
 # Calibration (the first frame's image_to_ground for this corner and mounting) is a
 # parameter file written by `vehicle-nlos calibrate DRIVE.yaml ... --params FILE`.
 launch:
-- arg: {name: camera, default: depthai, description: "camera source: depthai | v4l2"}
+- arg: {name: camera, default: depthai, description: "camera source: depthai | v4l2 (or video | images | bag, with camera_ingest.path:=FILE, for a desk test)"}
 - arg: {name: device, default: "", description: "depthai MxID/serial or IP, or a V4L2 device path ('' = first)"}
 - arg: {name: calibration, description: "parameter file setting stabilizer.image_to_ground (vehicle-nlos calibrate --params)"}
 - arg: {name: can_interface, default: socketcan, description: "python-can interface"}

@@ -83,6 +83,21 @@ def test_calibrate_command_updates_the_drive_and_writes_a_parameter_file(tmp_pat
     assert "needs --pitch" in capsys.readouterr().err
 
 
+def test_calibrate_changes_only_the_homography_of_the_drive(drive_copy) -> None:
+    """A recorder's own keys (unknown keys are the spec's to keep) and the video path as written (a
+    symlink was resolved to the far target's path) survive a calibration."""
+    import yaml
+
+    doc = yaml.safe_load(drive_copy.read_text())
+    doc["recorded_at"] = "2026-12-18T10:00:00Z"
+    doc["camera"]["distortion"] = [0.1, -0.02, 0.0, 0.0]
+    drive_copy.write_text(yaml.safe_dump(doc, sort_keys=False))
+    assert main(["calibrate", str(drive_copy), *MOUNTING]) == 0
+    after = yaml.safe_load(drive_copy.read_text())
+    assert after["corner"]["image_to_ground"] != doc["corner"]["image_to_ground"]
+    assert {k: v for k, v in after.items() if k != "corner"} == {k: v for k, v in doc.items() if k != "corner"}
+
+
 @pytest.fixture
 def drive_copy(tmp_path):
     """A copy of parked_approach's drive.yaml (the video linked) that calibrate may rewrite."""

@@ -6,7 +6,7 @@ from __future__ import annotations
 import graph_nodes
 import pytest
 
-from vehicle_nlos.errors import ConfigError, LaunchError, ParameterError
+from vehicle_nlos.errors import ConfigError, LaunchError
 from vehicle_nlos.runtime import load_launch, parse_assignments
 
 graph_nodes.register()
@@ -142,12 +142,27 @@ def test_error_in_an_included_file_names_that_file(tmp_path):
 
 
 def test_missing_param_file_named_by_from(tmp_path):
+    """Named with the launch file and its key (it named only the missing file)."""
     f = tmp_path / "a.launch.yaml"
     f.write_text("launch:\n- node: {pkg: nlos_test, exec: idle, param: [{from: nope.yaml}]}\n")
-    with pytest.raises(ParameterError, match="parameter file not found") as err:
+    with pytest.raises(LaunchError, match="parameter file 'nope.yaml' not found.*nor beside a.launch.yaml") as err:
         load_launch(f)
-    assert err.value.file == str(tmp_path / "nope.yaml")
+    assert err.value.file == str(f) and err.value.key == "launch[0].node.param[0].from"
     assert isinstance(err.value, ConfigError)
+
+
+def test_a_relative_path_is_read_from_the_working_directory_first(tmp_path, monkeypatch):
+    """As ROS reads it: `launch launch/vehicle.launch.yaml calibration:=cal.yaml` means ./cal.yaml (it
+    looked beside the launch file only, and the README's own command failed)."""
+    (tmp_path / "launch").mkdir()
+    f = tmp_path / "launch" / "a.launch.yaml"
+    f.write_text("launch:\n- arg: {name: cal}\n- node: {pkg: nlos_test, exec: idle, param: [{from: $(var cal)}]}\n")
+    (tmp_path / "cal.yaml").write_text("idle:\n  ros__parameters: {gain: 3.0}\n")
+    (tmp_path / "launch" / "cal.yaml").write_text("idle:\n  ros__parameters: {gain: 1.0}\n")
+    monkeypatch.chdir(tmp_path)
+    assert load_launch(f, {"cal": "cal.yaml"})[0].params == {"gain": 3.0}
+    (tmp_path / "cal.yaml").unlink()  # nothing here: beside the launch file, as before
+    assert load_launch(f, {"cal": "cal.yaml"})[0].params == {"gain": 1.0}
 
 
 def test_a_param_file_without_an_entry_for_the_node_is_an_error(tmp_path):

@@ -233,9 +233,8 @@ def run(args: argparse.Namespace) -> int:
         _write(args.params, param_file_text(H).encode(), "--params")
     if overlay_image is not None:
         _write(args.overlay, overlay_image, "--overlay")
-    d.image_to_ground = H
     try:
-        drive_mod.save(d)
+        drive_mod.save_homography(d.path, H)
     except OSError as exc:
         raise ConfigError(f"cannot write: {exc.strerror or exc}", file=d.path) from None
     print(f"wrote corner.image_to_ground to {d.path}")

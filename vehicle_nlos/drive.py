@@ -181,6 +181,19 @@ def save(drive: Drive) -> Path:
     return drive.path
 
 
+def save_homography(path: str | Path, H: np.ndarray) -> Path:
+    """Set ``corner.image_to_ground`` of the drive.yaml at ``path`` to ``H``, every other key as it was
+    (unknown keys are the spec's to keep: a recorder's own; ``video`` as written, not resolved). YAML
+    comments do not survive (PyYAML does not keep them)."""
+    path = Path(path)
+    load(path)  # a drive this could break is refused first
+    doc = yamlio.safe_load(path.read_text(encoding="utf-8"), unique_keys=True)
+    doc["corner"]["image_to_ground"] = np.asarray(H, dtype=float).tolist()
+    path.write_text(yaml.safe_dump(doc, sort_keys=False, default_flow_style=None, allow_unicode=True),
+                    encoding="utf-8")
+    return path
+
+
 @dataclass(slots=True)
 class Truth:
     """Ground truth of a simulated drive (truth.json)."""

@@ -29,7 +29,8 @@ holding ``launch/``), ``$(dirname)`` (folder of the current file); they nest
 and may be quoted. Command-line ``name:=value`` sets launch arguments;
 ``node.key:=value`` (node name or fully qualified name) overrides a node
 parameter (`apply_overrides`). Relative ``include`` and ``from`` paths are
-relative to the file that names them.
+read from the working directory, as ROS does (``calibration:=cal.yaml``), or,
+if nothing is there, from the folder of the file that names them.
 
 Safety: YAML is read with a safe loader (`vehicle_nlos.yamlio`); only YAML files can be included;
 executables are looked up by name in registered packages, never imported from
@@ -217,7 +218,12 @@ class _Loader:
         for j, item in enumerate(_list(body.get("param", []), f, f"{key}.param")):
             k = f"{key}.param[{j}]"
             if isinstance(item, dict) and set(item) == {"from"}:
-                pfile = _path(_text(item["from"], scope, f"{k}.from"), f)
+                text = _text(item["from"], scope, f"{k}.from")
+                pfile = _path(text, f)
+                if not pfile.is_file():
+                    where = "" if Path(text).is_absolute() else f" (nor beside {f.name})"
+                    raise LaunchError(f"parameter file '{text}' not found: {pfile} is not a file{where}", file=f,
+                                      key=f"{k}.from")
                 loaded = load_param_file(pfile)
                 if loaded and not entries_for(loaded, fqn, pfile):  # a misspelt node name gave nothing, silently
                     raise LaunchError(f"no entry of {pfile} is for node '{fqn}'", file=f, key=f"{k}.from",
@@ -413,8 +419,14 @@ def _namespace(outer: str, inner: str, file: Path, key: str) -> str:
 
 
 def _path(text: str, relative_to: Path) -> Path:
+    """A relative path as ROS reads it, from the working directory (``calibration:=cal.yaml`` on the command
+    line); failing that, from the folder of the file that names it; neither: the working directory's."""
     p = Path(text).expanduser()
-    return p if p.is_absolute() else relative_to.parent / p
+    if p.is_absolute():
+        return p
+    here = Path.cwd() / p
+    beside = relative_to.parent / p
+    return beside if not here.exists() and beside.exists() else here
 
 
 def _scalar_text(value: Any) -> str:
