@@ -58,6 +58,33 @@ def test_launched_graph_stops_within_a_second_on_signal(sig):
     assert "/camera/image_raw" in stdout and "/reporter" in stdout  # final statistics table
 
 
+def test_a_second_ctrl_c_while_stopping_does_not_abort_the_shutdown():
+    """Ctrl-C twice in a row (a terminal's process group gets it as well): the old handlers came back
+    before the shutdown ran, so the second aborted it (exit 130, a CAN log left empty)."""
+    proc = subprocess.Popen([*RUNNER, "launch", GRAPH, "fps:=50", "--stats", "0.2"], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        lines: queue.Queue = queue.Queue()
+        threading.Thread(target=_lines, args=(proc.stderr, lines), daemon=True).start()
+        seen = []
+        deadline = time.monotonic() + 30
+        while not any("statistics:" in s for s in seen):
+            line = lines.get(timeout=max(0.1, deadline - time.monotonic()))
+            assert line is not None, "".join(seen)
+            seen.append(line)
+        for _ in range(3):
+            proc.send_signal(signal.SIGINT)
+            time.sleep(0.003)
+        rc = proc.wait(timeout=10)
+    finally:
+        proc.kill()
+    while (line := lines.get(timeout=5)) is not None:
+        seen.append(line)
+    stderr = "".join(seen)
+    assert rc == 0 and "Traceback" not in stderr and "terminate called" not in stderr, stderr
+    assert "/camera/image_raw" in proc.stdout.read()  # the final statistics: the shutdown ran to its end
+
+
 def test_print_nodes_with_overrides():
     out = subprocess.run([*RUNNER, "launch", GRAPH, "fps:=12", "camera.seed:=5", "--print"], capture_output=True,
                          text=True, timeout=30)

@@ -212,6 +212,50 @@ def test_a_failed_replay_into_a_used_folder_leaves_no_mix_of_two_runs(tmp_path: 
     assert (out / "alerts.csv").read_bytes() != before["alerts.csv"]  # this run's, all UNAVAILABLE
 
 
+def test_ctrl_c_keeps_what_was_replayed(tmp_path: Path) -> None:
+    """Ctrl-C during a replay (to the whole process group, as a terminal sends it): the outputs hold the
+    frames replayed until then, the summary says so, exit status 130 (it exited silently, alerts.csv,
+    spacetime.png and overlay.png never written, and the tracker process died with a traceback)."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "out"
+    proc = subprocess.Popen([sys.executable, "-m", "vehicle_nlos.cli", "replay", str(DRIVE), "--out", str(out),
+                             "--can-log", str(tmp_path / "can.log"), "--realtime"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        time.sleep(5.0)  # start-up and a few seconds of the drive's 10, paced at its own rate
+        os.killpg(proc.pid, signal.SIGINT)
+        stdout, stderr = proc.communicate(timeout=60)
+    finally:
+        proc.kill()
+    assert proc.returncode == 130, stderr
+    assert "interrupted (Ctrl-C) after" in stdout and "Traceback" not in stderr, stderr
+    rows = (out / "alerts.csv").read_text().splitlines()
+    assert 30 < len(rows) < 300
+    assert {p.name for p in out.iterdir()} >= {"alerts.csv", "overlay.png", "recording.mcap", "spacetime.png"}
+
+
+def test_an_output_that_cannot_be_written_is_reported_and_the_rest_made(tmp_path: Path, capsys) -> None:
+    """A full disk or a path taken by a folder: the outputs that can be made are, the summary is printed,
+    and one error line names what was not written (a traceback before, and nothing after it)."""
+    out = tmp_path / "out"
+    (out / "spacetime.png").mkdir(parents=True)
+    assert main(["replay", str(DRIVE), "--out", str(out), "--duration", "3"]) == 2
+    captured = capsys.readouterr()
+    assert "could not write" in captured.err and "spacetime.png" in captured.err
+    assert len(captured.err.strip().splitlines()) == 1 and "replayed 90 frames" in captured.out
+    assert "alerts.csv" in captured.out and (out / "alerts.csv").stat().st_size > 0
+    (out / "recording.mcap").unlink()
+    (out / "recording.mcap").mkdir()  # the recording itself cannot be opened: refused before the replay
+    assert main(["replay", str(DRIVE), "--out", str(out), "--duration", "1"]) == 2
+    err = capsys.readouterr().err
+    assert "cannot write the recording" in err and "key 'out'" in err and len(err.strip().splitlines()) == 1
+
+
 def test_a_recording_that_ends_early_says_unavailable_to_its_end(tmp_path: Path) -> None:
     """A video cut short (a recorder that stopped, a full disk): the frames end at ~2 s of a container
     that says 10 s. The camera was blind from there, so the log goes on to the container's end with

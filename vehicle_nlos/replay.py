@@ -16,6 +16,7 @@ import csv
 import math
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -50,6 +51,9 @@ class ReplayResult:
     drive: drive_format.Drive
     frames: int = 0
     decoded: int = 0  # frames the camera could give (the others were invalid: damaged, unreadable)
+    interrupted: bool = False  # stopped by Ctrl-C: the outputs hold the frames replayed until then
+    written: list[Path] = field(default_factory=list)  # the --out files made
+    problems: list[str] = field(default_factory=list)  # outputs that could not be written, and why
     wall_s: float = 0.0
     drive_s: float = 0.0
     detections: list[msgs.Detection] = field(default_factory=list)
@@ -177,8 +181,11 @@ def replay(drive_path: str | Path, *, can_log: str | Path | None = None, out: st
         try:
             recording = Recording(out_dir / "recording.mcap", background=True,  # encodes on the second core
                                   camera_k=d.camera.K)
-        except BaseException:
+        except BaseException as exc:
             executor.stop()
+            if isinstance(exc, (OSError, RuntimeError)):  # foxglove's own errors are RuntimeErrors
+                raise ConfigError(f"cannot write the recording: {exc}", file=out_dir / "recording.mcap",
+                                  key="out", expected="a folder that can be written") from None
             raise
         for name, topic in topics.TOPICS.items():
             if topic.logged:
@@ -203,16 +210,22 @@ def replay(drive_path: str | Path, *, can_log: str | Path | None = None, out: st
             if bar and frames.n % 10 == 0 and frames.n != drawn:  # each 10th frame once (a frame is many steps)
                 drawn = frames.n
                 bar(frames.n, total)
+    except KeyboardInterrupt:  # Ctrl-C: stop here, and keep what was replayed (outputs, summary)
+        result.interrupted = True
     finally:
         executor.stop()
         result.wall_s = time.perf_counter() - wall0
         if recording:
-            recording.close()
+            try:
+                recording.close()
+                result.written.append(recording.path)
+            except (OSError, RuntimeError) as exc:  # a full disk: the rest is still written and reported
+                result.problems.append(f"{recording.path}: {exc.__cause__ or exc}")
         if bar:
             bar(frames.n, frames.n)
             bar.close()
     result.frames, result.decoded = frames.n, frames.valid
-    if not frames.n:
+    if not frames.n and not result.interrupted:
         raise ConfigError(f"no frame to replay from {start} s on" if start else "the drive has no frames",
                           file=d.path, key="start" if start else "video",
                           expected=f"a start within the drive ({frame_count(d) or 'its'} frames)"
@@ -236,17 +249,29 @@ def write_alerts_csv(result: ReplayResult, path: Path) -> None:
 
 def write_outputs(result: ReplayResult, out_dir: Path, first: tuple[msgs.Image, msgs.GroundPatch] | None,
                   truth: drive_format.Truth | None = None) -> None:
-    """alerts.csv, overlay.png (``first``: a frame and its patch) and spacetime.png (with ``truth``
-    drawn in) beside the recording."""
+    """alerts.csv, overlay.png (``first``: a frame and its patch), profiles.npz and spacetime.png (with
+    ``truth`` drawn in) beside the recording. Each that is made goes into ``result.written``; one that
+    cannot be (a full disk) into ``result.problems``, and the others are still made."""
     import cv2
 
     from vehicle_nlos import geometry, overlay, spacetime
 
-    write_alerts_csv(result, out_dir / "alerts.csv")
+    def attempt(name: str, make: Callable[[Path], object]) -> None:
+        path = out_dir / name
+        try:
+            if make(path) is False:  # cv2.imwrite says False
+                raise OSError("could not be written")
+            result.written.append(path)
+        except ConfigError as exc:  # already names the file
+            result.problems.append(str(exc))
+        except (OSError, ValueError, cv2.error) as exc:
+            result.problems.append(f"{path}: {exc}")
+
+    attempt("alerts.csv", lambda path: write_alerts_csv(result, path))
     if first is not None:
         image, patch = first
         region = geometry.Region(*patch.rho_range) if patch.rho_range else geometry.Region()
-        cv2.imwrite(str(out_dir / "overlay.png"), overlay.draw(image.image, patch.H, region))
+        attempt("overlay.png", lambda path: cv2.imwrite(str(path), overlay.draw(image.image, patch.H, region)))
     made = {"overlay.png": first is not None, "profiles.npz": bool(result.profiles),
             "spacetime.png": bool(result.profiles)}
     for name in (n for n, ok in made.items() if not ok):  # not left from an earlier run beside this one's
@@ -258,12 +283,13 @@ def write_outputs(result: ReplayResult, out_dir: Path, first: tuple[msgs.Image, 
     levels = {d.seq: int(d.level) for d in result.detections}
     level = np.array([levels.get(p.seq, int(msgs.AlertLevel.UNAVAILABLE)) for p in result.profiles])
     bearings = result.profiles[0].bearings_deg
-    spacetime.save_profiles(out_dir / "profiles.npz", t, bearings, x,
-                            std=np.stack([p.std for p in result.profiles]),
-                            valid=np.array([p.valid for p in result.profiles]), level=level)
+    attempt("profiles.npz", lambda path: spacetime.save_profiles(
+        path, t, bearings, x, std=np.stack([p.std for p in result.profiles]),
+        valid=np.array([p.valid for p in result.profiles]), level=level))
     tracks, emerge = spacetime.truth_tracks(truth) if truth is not None else ([], [])
-    spacetime.write_spacetime_png(out_dir / "spacetime.png", t, bearings, x, truth=tracks, emerge=emerge,
-                                  level=level, title=f"{result.drive.path.parent.name}: hidden bearing profile")
+    attempt("spacetime.png", lambda path: spacetime.write_spacetime_png(
+        path, t, bearings, x, truth=tracks, emerge=emerge, level=level,
+        title=f"{result.drive.path.parent.name}: hidden bearing profile"))
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -283,10 +309,17 @@ def run(args: argparse.Namespace) -> int:
     result = replay(args.drive, can_log=args.can_log, out=args.out, realtime=args.realtime, start=args.start,
                     duration=args.duration, params=args.param, progress=sys.stderr.isatty())
     print(result.summary())
-    if args.out:
-        print(f"outputs in {args.out}/: recording.mcap (open in Foxglove), spacetime.png, overlay.png, alerts.csv")
+    if result.interrupted:
+        print(f"interrupted (Ctrl-C) after {result.frames} frames: the outputs hold those")
+    if args.out and result.written:
+        names = ", ".join(p.name + (" (open in Foxglove)" if p.suffix == ".mcap" else "") for p in result.written)
+        print(f"outputs in {args.out}/: {names}")
     if args.can_log:
         print(f"CAN log: {args.can_log} (decode with `vehicle-nlos listen --log {args.can_log}`)")
+    if result.problems:
+        raise ConfigError("could not write " + "; ".join(result.problems), key="out")
+    if result.interrupted:
+        return 130
     if not result.decoded:  # replayed, all UNAVAILABLE, outputs written: but the drive is not what it should be
         raise ConfigError(f"none of its {result.frames} frames could be decoded (the warnings above say why)",
                           file=result.drive.path, key="video", expected="frames the camera sources can read")

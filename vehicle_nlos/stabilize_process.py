@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import mmap
 import os
+import signal
 import socket
 import subprocess
 import sys
@@ -273,6 +274,7 @@ def main(argv: list[str]) -> int:
     960x540 bench drive: 12% less CPU in this process, replay 9-23% faster, latency unchanged)."""
     cv2.setNumThreads(1)
     keep_freed_memory()
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole group: the parent decides, then closes
     try:
         _serve(Connection(int(argv[0])), int(argv[1]))
     except (EOFError, BrokenPipeError, KeyboardInterrupt):

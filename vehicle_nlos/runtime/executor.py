@@ -592,9 +592,11 @@ class ThreadedExecutor(Executor):
                 if self._stop.wait(min([*wake, _IDLE_CHECK_S if until_sources_done else _WAKE_MAX_S])):
                     break
         finally:
-            for sig, handler in restore.items():
-                signal.signal(sig, handler)
-            self.shutdown()
+            try:
+                self.shutdown()  # with our handlers still in place: a second Ctrl-C must not abort it
+            finally:
+                for sig, handler in restore.items():
+                    signal.signal(sig, handler)
 
     def shutdown(self) -> None:
         """Stop every thread (each calls its node's ``on_stop``) within ``shutdown_timeout_s``."""
@@ -716,7 +718,8 @@ class ThreadedExecutor(Executor):
             return {}
 
         def handler(signum: int, _frame: object) -> None:
-            log.info("%s: shutting down", signal.Signals(signum).name)
+            log.info("%s: %s", signal.Signals(signum).name,
+                     "already shutting down" if self._stop.is_set() else "shutting down")
             self._stop.set()
 
         return {sig: signal.signal(sig, handler) for sig in (signal.SIGINT, signal.SIGTERM)}

@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import argparse
 import logging
+import signal
+import threading
 
 from vehicle_nlos.runtime.executor import DeterministicExecutor, Executor, ThreadedExecutor
 from vehicle_nlos.runtime.launch import apply_overrides, build, declared_args, load_launch, parse_assignments
@@ -53,6 +55,8 @@ def run(args: argparse.Namespace) -> int:
     mode = "deterministic" if args.deterministic else "threaded; Ctrl-C to stop"
     log.info("running %d nodes (%s): %s", len(specs), mode, ", ".join(s.fqn for s in specs))
     executor.run()
+    if threading.current_thread() is threading.main_thread():  # stopped: the process only has to exit now,
+        signal.signal(signal.SIGINT, signal.SIG_IGN)  # and a late Ctrl-C of the same burst must not kill it
     if args.stats is not None:
         print(executor.report())
     log.info("stopped")
