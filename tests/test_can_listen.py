@@ -215,7 +215,7 @@ def test_an_extended_frame_with_a_dbc_id_is_not_the_dbc_message(codec, tmp_path,
     assert [e.kind for e in receiver.feed(0.01, 0x2A0, data)] == [UPDATE]
     log = tmp_path / "ext.log"
     log.write_text(f"(0.000000) can0 000002A0#{data.hex().upper()}\n(0.100000) can0 000002A1#{data.hex()}\n")
-    assert cli.main(["listen", "--log", str(log)]) == 0
+    assert cli.main(["listen", "--log", str(log)]) == 1  # no frame of ours at all: not a clean log
     out, err = capsys.readouterr()
     assert out == "" and "NLOS_ALERT: nothing received" in err and "NLOS_STATUS: nothing received" in err
     assert decode_log(log) == []

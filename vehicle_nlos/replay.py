@@ -120,7 +120,9 @@ class _FrameCounter:
 def frame_count(d: drive_format.Drive) -> int | None:
     """Frames in the drive's video, when the container says (for the progress bar)."""
     if d.video.is_dir() and not d.is_bag:
-        return sum(1 for p in d.video.iterdir() if p.is_file())
+        from vehicle_nlos.camera.images import IMAGE_SUFFIXES
+
+        return sum(1 for p in d.video.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
     if d.is_bag:
         return None
     import cv2
@@ -152,6 +154,10 @@ def replay(drive_path: str | Path, *, can_log: str | Path | None = None, out: st
     if not (math.isfinite(start) and start >= 0 and duration_ok):
         raise ConfigError(f"start {start} / duration {duration}", key="start/duration",
                           expected="start >= 0 and duration > 0 seconds, finite")
+    known = frame_count(d) if start else None
+    if known is not None and d.fps and start >= known / d.fps:  # before anything is opened or written
+        raise ConfigError(f"no frame to replay from {start} s on", file=d.path, key="start",
+                          expected=f"a start within the drive ({known} frames)")
     out_dir = Path(out) if out else None
     truth = None
     if out_dir:

@@ -10,7 +10,8 @@ frame's values as ``last_good``, not ``signals``. A summary goes to stderr at
 the end. A malformed log line (a logger killed mid-line cuts the last one) is a
 warning naming FILE:LINE and is skipped, the rest still decoded. The exit status
 is 1 when anything was wrong (a malformed line, a timeout, a bad CRC or frame, a
-repeated or skipped counter), so a script can check a log; 2 for bad arguments.
+repeated or skipped counter, a log with no frame of the DBC's messages at all),
+so a script can check a log; 2 for bad arguments.
 Extended (29-bit) frames are not the DBC's standard-ID messages, whatever their number.
 
 `decode_log` is the same check for programs (the benchmark, tests): the good
@@ -46,7 +47,8 @@ _FD_LENGTHS = frozenset((*range(9), 12, 16, 20, 24, 32, 48, 64))
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.epilog = ("exit status: 0 all frames good and on time; 1 a malformed log line, a timeout, a bad CRC or "
-                     "frame, or a repeated or skipped counter; 2 bad arguments or an unreadable log")
+                     "frame, a repeated or skipped counter, or a log without any frame of the DBC's messages; "
+                     "2 bad arguments or an unreadable log")
     src = parser.add_mutually_exclusive_group()
     src.add_argument("--log", metavar="FILE", type=Path, help="read a candump -L log (.log) instead of a bus")
     src.add_argument("--interface", metavar="I", default="",
@@ -99,7 +101,8 @@ def run(args: argparse.Namespace) -> int:
         problems += sum(v for k, v in st.events.items() if k != UPDATE)
     if malformed:
         print(f"{args.log}: {len(malformed)} malformed line(s) skipped", file=sys.stderr)
-    return 1 if malformed or problems else 0
+    silent = args.log is not None and not any(st.applied for st in receiver.states.values())
+    return 1 if malformed or problems or silent else 0  # a log with no frame of ours is not a clean one
 
 
 def _listen_live(args: argparse.Namespace, receiver: AlertReceiver, out: _Printer) -> None:

@@ -9,9 +9,11 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import signal
 import threading
 
+from vehicle_nlos.errors import ConfigError
 from vehicle_nlos.runtime.executor import DeterministicExecutor, Executor, ThreadedExecutor
 from vehicle_nlos.runtime.launch import apply_overrides, build, declared_args, load_launch, parse_assignments
 
@@ -32,6 +34,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.stats is not None and not (args.stats > 0 and math.isfinite(args.stats)):
+        raise ConfigError(f"bad period {args.stats}", key="--stats", expected="seconds > 0")
     if args.show_args:
         for a in declared_args(args.file):
             default = "(required)" if a.default is None else f"(default: '{a.default}')"

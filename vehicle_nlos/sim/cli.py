@@ -27,6 +27,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.frames is not None and args.frames < 1:
+        raise ConfigError(f"bad frame count {args.frames}", key="--frames", expected="at least 1")
     if args.all is not None:
         if args.scenario or args.outdir:
             raise ConfigError("give either SCENARIO.yaml OUTDIR or --all [ROOT], not both")
@@ -40,6 +42,11 @@ def run(args: argparse.Namespace) -> int:
             raise ConfigError("need SCENARIO.yaml and OUTDIR (or --all [ROOT])")
         jobs = [(load_scenario(args.scenario), args.outdir)]
     for sc, outdir in jobs:
+        try:
+            Path(outdir).mkdir(parents=True, exist_ok=True)
+        except OSError as exc:  # a file there, or a folder that cannot be written
+            raise ConfigError(f"cannot make the output folder: {exc.strerror or exc}", file=outdir,
+                              key="OUTDIR", expected="a folder that can be written") from None
         bar = None if args.quiet else ProgressBar(f"{sc.name:<24}")
         path = render_drive(sc, outdir, progress=bar, max_frames=args.frames)
         if bar is None:
