@@ -89,6 +89,15 @@ idle:
     assert params_for(loaded, "/front/deep/x", f) == {"gain": 1.0, "count": 1}  # '*' is one token
 
 
+def test_namespaces_may_nest_node_entries_as_rcl_reads_them(tmp_path):
+    """front: {idle: {ros__parameters: ...}} is /front/idle's entry (it was refused)."""
+    f = tmp_path / "p.yaml"
+    f.write_text("/front:\n  idle:\n    ros__parameters: {gain: 3.0}\n  deep:\n    x:\n      ros__parameters: {count: 2}\n")
+    loaded = load_param_file(f)
+    assert params_for(loaded, "/front/idle", f) == {"gain": 3.0}
+    assert params_for(loaded, "/front/deep/x", f) == {"count": 2} and params_for(loaded, "/idle", f) == {}
+
+
 def test_a_wildcard_entry_gives_a_node_only_what_it_declares(tmp_path):
     """As in ROS 2, a '/**' or '/ns/*' entry shared by several kinds of node gives each node the
     parameters it declares (a shared use_sim_time once failed every node without it); an entry

@@ -187,12 +187,18 @@ def load_param_file(path: str | Path) -> dict[str, dict[str, Any]]:
         raise ParameterError("a parameter file is a mapping of node names", file=path,
                              expected="'<node>: {ros__parameters: {...}}'")
     out: dict[str, dict[str, Any]] = {}
-    for key, body in data.items():
-        key = str(key)
+    entries = [(str(key), body) for key, body in data.items()]
+    while entries:
+        key, body = entries.pop(0)
         _pattern(key, path)  # validates the key
+        if isinstance(body, dict) and body and "ros__parameters" not in body \
+                and all(isinstance(v, dict) for v in body.values()):
+            # a namespace level, as rcl reads it: front: {detector: {ros__parameters: ...}} is front/detector
+            entries[:0] = [(f"{key.rstrip('/')}/{sub}", inner) for sub, inner in body.items()]
+            continue
         if not isinstance(body, dict) or set(body) != {"ros__parameters"}:
             raise ParameterError("each node entry holds exactly 'ros__parameters'", file=path, key=key,
-                                 expected="'ros__parameters: {name: value, ...}'")
+                                 expected="'ros__parameters: {name: value, ...}', or namespaces nesting such entries")
         params = body["ros__parameters"] or {}
         if not isinstance(params, dict):
             raise ParameterError("'ros__parameters' must be a mapping", file=path,
