@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from vehicle_nlos.detect import Detector as DetectorLogic
 from vehicle_nlos.detect import DetectorConfig
+from vehicle_nlos.errors import ParameterError
 from vehicle_nlos.msgs import BearingProfile
 from vehicle_nlos.runtime import Node, Param
 
@@ -62,7 +63,11 @@ class Detector(Node):
     }
 
     def on_start(self) -> None:
-        self.logic = DetectorLogic(DetectorConfig.from_mapping(dict(self.params)))  # ParameterError if inconsistent
+        try:
+            self.logic = DetectorLogic(DetectorConfig.from_mapping(dict(self.params)))
+        except ParameterError as exc:  # inconsistent values: say which node, and where the value came from
+            raise self.param_error(exc.key or "", exc.message.removeprefix("detector: "),
+                                   exc.expected or "a consistent detector configuration") from None
         self.pub = self.create_publisher("nlos/detection")
         self.create_subscription("nlos/profile", self.on_profile)
 

@@ -135,7 +135,11 @@ class Stabilizer(Node):
 
     def on_start(self) -> None:
         self.H0 = self._first_homography()
-        self.region = Region(self.param("rho_min"), self.param("rho_max"))
+        try:
+            self.region = Region(self.param("rho_min"), self.param("rho_max"))
+        except GeometryError as exc:
+            raise self.param_error("rho_min", f"{self.param('rho_min')} with rho_max {self.param('rho_max')}",
+                                   "0 <= rho_min < rho_max (metres)") from None
         self.config = StabConfig.from_params({name: self.param(name) for name in _TRACKING})
         raster, (lo, hi) = self.param("sample_raster_m"), TEXEL_RANGE_M
         if raster and not lo <= raster <= hi:

@@ -112,10 +112,17 @@ def test_bad_span_or_output_folder_is_one_clear_line(args, words, capsys) -> Non
     assert len(err) == 1 and all(w in err[0] for w in words), err
 
 
-def test_bad_param_override_is_one_clear_line(capsys) -> None:
-    assert main(["replay", str(DRIVE), "--param", "detector.no_such_param:=1"]) == 2
+@pytest.mark.parametrize("args, words", [
+    (["--param", "detector.no_such_param:=1"], ["no_such_param", "detector"]),
+    # values each fine alone, inconsistent together: the node, the key and the source are named
+    (["--param", "stabilizer.rho_min:=3.5"], ["command line", "'rho_min'", "/stabilizer", "rho_max 3.0"]),
+    (["--param", "detector.warmup_s:=0.5"], ["command line", "'warmup_s'", "/detector", "settling time"]),
+    (["--can-log", "x.txt"], ["key '--can-log'", "x.txt", ".log"]),
+])
+def test_bad_param_override_is_one_clear_line(args, words, capsys) -> None:
+    assert main(["replay", str(DRIVE), "--duration", "1", *args]) == 2
     err = capsys.readouterr().err
-    assert "no_such_param" in err and "detector" in err
+    assert len(err.strip().splitlines()) == 1 and all(w in err for w in words), err
 
 
 def test_progress_bar_counts_frames_against_the_video_and_ends_on_its_own_line(capsys) -> None:

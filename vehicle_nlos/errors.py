@@ -20,6 +20,7 @@ class ConfigError(NlosError):
 
     def __init__(self, message: str, *, file: str | Path | None = None, key: str | None = None,
                  expected: str | None = None) -> None:
+        self.message = message  # what is wrong, without the file, key and expectation
         self.file = str(file) if file is not None else None
         self.key = key
         self.expected = expected

@@ -154,6 +154,9 @@ def replay(drive_path: str | Path, *, can_log: str | Path | None = None, out: st
     if not (math.isfinite(start) and start >= 0 and duration_ok):
         raise ConfigError(f"start {start} / duration {duration}", key="start/duration",
                           expected="start >= 0 and duration > 0 seconds, finite")
+    if can_log and Path(can_log).suffix != ".log":
+        raise ConfigError("the CAN log must be a candump -L file", file=can_log, key="--can-log",
+                          expected="a path ending in .log")
     known = frame_count(d) if start else None
     if known is not None and d.fps and start >= known / d.fps:  # before anything is opened or written
         raise ConfigError(f"no frame to replay from {start} s on", file=d.path, key="start",
@@ -300,7 +303,7 @@ def write_outputs(result: ReplayResult, out_dir: Path, first: tuple[msgs.Image, 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("drive", type=Path, help="drive.yaml (shared/spec/drive-format.md)")
-    p.add_argument("--can-log", type=Path, help="write every CAN frame sent, candump -L format, drive time")
+    p.add_argument("--can-log", type=Path, help="write every CAN frame sent to FILE.log (candump -L, drive time)")
     p.add_argument("--out", type=Path, help="write recording.mcap, spacetime.png, overlay.png, alerts.csv here")
     p.add_argument("--realtime", action="store_true", help="pace frames at the drive's own rate")
     p.add_argument("--start", type=float, default=0.0,
