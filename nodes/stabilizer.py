@@ -137,7 +137,7 @@ class Stabilizer(Node):
         self.H0 = self._first_homography()
         try:
             self.region = Region(self.param("rho_min"), self.param("rho_max"))
-        except GeometryError as exc:
+        except GeometryError:
             raise self.param_error("rho_min", f"{self.param('rho_min')} with rho_max {self.param('rho_max')}",
                                    "0 <= rho_min < rho_max (metres)") from None
         self.config = StabConfig.from_params({name: self.param(name) for name in _TRACKING})

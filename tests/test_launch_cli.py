@@ -28,19 +28,30 @@ def _lines(stream, out: queue.Queue) -> None:
     out.put(None)
 
 
-@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
-def test_launched_graph_stops_within_a_second_on_signal(sig):
+def _running_graph() -> tuple[subprocess.Popen, queue.Queue, list[str]]:
+    """The test graph launched, once it runs and its rate monitor has reported: (process, stderr lines
+    still to come, stderr lines so far)."""
     proc = subprocess.Popen([*RUNNER, "launch", GRAPH, "fps:=50", "--stats", "0.2"], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
+    lines: queue.Queue = queue.Queue()
+    threading.Thread(target=_lines, args=(proc.stderr, lines), daemon=True).start()
+    seen: list[str] = []
+    deadline = time.monotonic() + 30
     try:
-        lines: queue.Queue = queue.Queue()
-        threading.Thread(target=_lines, args=(proc.stderr, lines), daemon=True).start()
-        seen = []
-        deadline = time.monotonic() + 30
-        while not any("statistics:" in s for s in seen):  # running, and the rate monitor has reported
+        while not any("statistics:" in s for s in seen):
             line = lines.get(timeout=max(0.1, deadline - time.monotonic()))
             assert line is not None, "".join(seen)
             seen.append(line)
+    except BaseException:
+        proc.kill()
+        raise
+    return proc, lines, seen
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_launched_graph_stops_within_a_second_on_signal(sig):
+    proc, lines, seen = _running_graph()
+    try:
         assert "running 3 nodes (threaded" in "".join(seen)
         t0 = time.monotonic()
         proc.send_signal(sig)
@@ -61,17 +72,8 @@ def test_launched_graph_stops_within_a_second_on_signal(sig):
 def test_a_second_ctrl_c_while_stopping_does_not_abort_the_shutdown():
     """Ctrl-C twice in a row (a terminal's process group gets it as well): the old handlers came back
     before the shutdown ran, so the second aborted it (exit 130, a CAN log left empty)."""
-    proc = subprocess.Popen([*RUNNER, "launch", GRAPH, "fps:=50", "--stats", "0.2"], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+    proc, lines, seen = _running_graph()
     try:
-        lines: queue.Queue = queue.Queue()
-        threading.Thread(target=_lines, args=(proc.stderr, lines), daemon=True).start()
-        seen = []
-        deadline = time.monotonic() + 30
-        while not any("statistics:" in s for s in seen):
-            line = lines.get(timeout=max(0.1, deadline - time.monotonic()))
-            assert line is not None, "".join(seen)
-            seen.append(line)
         for _ in range(3):
             proc.send_signal(signal.SIGINT)
             time.sleep(0.003)
