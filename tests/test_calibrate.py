@@ -107,7 +107,7 @@ def drive_copy(tmp_path):
     return drive.save(src)
 
 
-MOUNTING = ["--height", "1.3", "--pitch", "15", "--corner", "300,300", "--wall", "200,300"]
+MOUNTING = ["--height", "1.3", "--pitch", "15", "--corner", "170,157", "--wall", "102,203"]  # the region in view
 
 
 def _replace(args: list[str], flag: str, value: str) -> list[str]:
@@ -147,10 +147,13 @@ def test_calibrate_refuses_a_malformed_or_non_finite_point(drive_copy, capsys, p
     (["--height", "1.3", "--pitch", "15", "--corner", "300,300", "--wall", "300,300"], "same floor point"),
     ([a for p in ("100,400,1,-1", "200,400,2,-1", "300,400,3,-1", "400,400,4,-1") for a in ("--point", p)],
      "degenerate"),
-    (["--height", "1.3", "--pitch", "15", "--corner", "300,5", "--wall", "200,300"], "horizon")])
+    (["--height", "1.3", "--pitch", "15", "--corner", "300,5", "--wall", "200,300"], "horizon"),
+    # what the replay would refuse: a pixel off the frames, a region out of view
+    (["--height", "1.3", "--pitch", "15", "--corner", "5000,4000", "--wall", "102,203"], "outside the 640x360"),
+    (["--height", "1.3", "--pitch", "15", "--corner", "300,300", "--wall", "200,300"], "observation region")])
 def test_calibrate_refuses_geometry_that_gives_no_homography_and_writes_nothing(drive_copy, capsys, args, words):
-    """A wall pixel on the corner, four points in a row, a corner above the horizon: one line saying
-    so, exit 2, drive.yaml untouched."""
+    """A wall pixel on the corner, four points in a row, a corner above the horizon, a pixel off the
+    frames or a region the camera does not see: one line saying so, exit 2, drive.yaml untouched."""
     before = drive_copy.read_bytes()
     assert main(["calibrate", str(drive_copy), *args]) == 2
     err = capsys.readouterr().err

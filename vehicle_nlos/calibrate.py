@@ -184,6 +184,25 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--params", type=Path, help="also write a stabilizer parameter file for launch/vehicle.launch.yaml")
 
 
+def _check_in_view(args: argparse.Namespace, d, H: np.ndarray) -> None:
+    """The pixels given lie in the drive's frames, and the observation region is in the first frame under
+    ``H`` (what the replay requires): a calibration the replay would refuse is refused here."""
+    from vehicle_nlos import geometry, overlay
+
+    h, w = overlay.first_frame(d).shape[:2]
+    named = [("--point", p.split(",")[:2]) for p in args.point or []] or \
+        [(f"--{n}", getattr(args, n).split(",")) for n in ("corner", "wall")]
+    for key, (u, v) in ((k, map(float, uv)) for k, uv in named):
+        if not (0 <= u <= w - 1 and 0 <= v <= h - 1):
+            raise ConfigError(f"pixel {u:g},{v:g} is outside the {w}x{h} frames of {d.video.name}", key=key,
+                              expected=f"0..{w - 1}, 0..{h - 1}")
+    try:
+        geometry.validate_homography(H, geometry.Region(), (h, w))
+    except GeometryError as exc:
+        raise ConfigError(f"the calibration does not show the observation region: {exc}",
+                          key="--point" if args.point else "--corner") from None
+
+
 def run(args: argparse.Namespace) -> int:
     """Compute the homography and check every output before writing any: a bad argument or
     path never leaves drive.yaml rewritten with a parameter file or overlay missing."""
@@ -212,6 +231,7 @@ def run(args: argparse.Namespace) -> int:
                           args.yaw, args.roll)
     if not np.all(np.isfinite(H)) or is_singular(H):
         raise GeometryError("the calibration gives no usable homography (not finite or singular)")
+    _check_in_view(args, d, H)
     if not os.access(d.path, os.W_OK):
         raise ConfigError("cannot write the drive file", file=d.path)
     if args.params:
