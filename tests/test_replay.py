@@ -331,7 +331,9 @@ def test_the_overlay_shows_the_replayed_frame_with_its_own_homography_and_region
     moving = project_share() / "sim_data/moving_approach/drive.yaml"
     r = replay(moving, start=4.0, duration=0.1, out=tmp_path, params=["stabilizer.rho_max:=2.0"])
     img = cv2.imread(str(tmp_path / "overlay.png"))
-    v, u = np.nonzero(np.all(img == ov.CORNER_COLOUR, axis=2))
+    marks = np.all(img == ov.CORNER_COLOUR, axis=2)
+    marks[:80, :420] = False  # the key's line "corner (...)" is written in that colour too
+    v, u = np.nonzero(marks)
     cu, cv_ = r.profiles[0].quality.corner_px
     assert len(u) > 20 and abs(np.median(u) - cu) < 2 and abs(np.median(v) - cv_) < 2
     # the frame and the patch's homography and region are what is drawn

@@ -30,8 +30,10 @@ def draw(image: np.ndarray, H: np.ndarray, region: geometry.Region) -> np.ndarra
         cv2.line(out, (int(round(u[0])), int(round(v[0]))), (int(round(u[1])), int(round(v[1]))),
                  WALL_COLOUR, 2, cv2.LINE_AA)
         cv2.drawMarker(out, (int(round(u[0])), int(round(v[0]))), CORNER_COLOUR, cv2.MARKER_CROSS, 24, 2)
-    cv2.putText(out, f"observation region rho {region.rho_min:g}-{region.rho_max:g} m", (10, 24),
-                cv2.FONT_HERSHEY_SIMPLEX, 0.6, REGION_COLOUR, 2, cv2.LINE_AA)
+    for row, (text, colour) in enumerate(((f"observation region rho {region.rho_min:g}-{region.rho_max:g} m",
+                                           REGION_COLOUR), ("base of the visible wall (Y < 0)", WALL_COLOUR),
+                                          ("corner (the ground frame's origin)", CORNER_COLOUR))):
+        cv2.putText(out, text, (10, 24 + 22 * row), cv2.FONT_HERSHEY_SIMPLEX, 0.6, colour, 2, cv2.LINE_AA)
     return out
 
 

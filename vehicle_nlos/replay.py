@@ -86,8 +86,9 @@ class ReplayResult:
         lines = [f"replayed {self.frames} frames ({self.drive_s:.1f} s of drive) in {self.wall_s:.2f} s: "
                  f"{self.fps:.0f} frames/s, {self.realtime_multiple:.1f}x real time",
                  f"unavailable {self.fraction_unavailable:.0%} of frames; alerts:"]
-        lines += [f"  t={a.t:7.2f} s  {a.level.name:<11} bearing {a.bearing_deg:5.1f} deg  "
-                  f"confidence {a.confidence:.0%}" for a in self.alerts]
+        targets = (msgs.AlertLevel.MOTION, msgs.AlertLevel.APPROACHING)  # bearing 0 is a bearing, not "none"
+        lines += [f"  t={a.t:7.2f} s  {a.level.name:<11} " + (f"bearing {a.bearing_deg:5.1f} deg  " if a.level in targets
+                  else " " * 19) + f"confidence {a.confidence:.0%}" for a in self.alerts]
         return "\n".join(lines)
 
 
@@ -247,13 +248,21 @@ def replay(drive_path: str | Path, *, can_log: str | Path | None = None, out: st
 
 
 def write_alerts_csv(result: ReplayResult, path: Path) -> None:
-    """One row per frame: drive time, level and the tracked target."""
+    """One row per frame: drive time (as the CAN log writes it), level, the tracked target, faults.
+
+    The target's bearing and rate are empty cells unless the level is MOTION or APPROACHING: bearing 0
+    is a real bearing (just behind the wall edge), not "no target". ``faults`` is the bitmask of
+    NLOS_STATUS, ``fault_names`` the same by name."""
+    targets = (msgs.AlertLevel.MOTION, msgs.AlertLevel.APPROACHING)
     with path.open("w", newline="") as f:
         w = csv.writer(f)
-        w.writerow(["t", "seq", "level", "bearing_deg", "bearing_rate_dps", "confidence", "snr", "faults"])
+        w.writerow(["t", "seq", "level", "bearing_deg", "bearing_rate_dps", "confidence", "snr", "faults",
+                    "fault_names"])
         for d in result.detections:
-            w.writerow([f"{d.stamp:.4f}", d.seq, d.level.name, f"{d.bearing_deg:.2f}", f"{d.bearing_rate_dps:.2f}",
-                        f"{d.confidence:.3f}", f"{d.snr:.2f}", int(d.faults)])
+            seen = d.level in targets
+            w.writerow([f"{d.stamp:.6f}", d.seq, d.level.name, f"{d.bearing_deg:.2f}" if seen else "",
+                        f"{d.bearing_rate_dps:.2f}" if seen else "", f"{d.confidence:.3f}", f"{d.snr:.2f}",
+                        int(d.faults), "|".join(b.name for b in msgs.Fault if b and d.faults & b)])
 
 
 def write_outputs(result: ReplayResult, out_dir: Path, first: tuple[msgs.Image, msgs.GroundPatch] | None,
@@ -304,7 +313,8 @@ def write_outputs(result: ReplayResult, out_dir: Path, first: tuple[msgs.Image, 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("drive", type=Path, help="drive.yaml (shared/spec/drive-format.md)")
     p.add_argument("--can-log", type=Path, help="write every CAN frame sent to FILE.log (candump -L, drive time)")
-    p.add_argument("--out", type=Path, help="write recording.mcap, spacetime.png, overlay.png, alerts.csv here")
+    p.add_argument("--out", type=Path, help="write recording.mcap, spacetime.png, overlay.png, alerts.csv, "
+                                            "profiles.npz here")
     p.add_argument("--realtime", action="store_true", help="pace frames at the drive's own rate")
     p.add_argument("--start", type=float, default=0.0,
                    help="begin at S seconds of drive (the stabiliser still tracks the frames before it: the "

@@ -95,7 +95,9 @@ def spacetime_image(t: np.ndarray, bearings_deg: np.ndarray, values: np.ndarray,
     # bearing 0 at the bottom: rows top->bottom are bearings high->low
     plot = diverging(cols.T[::-1] / scale)
     plot = cv2.resize(plot, (width, height), interpolation=cv2.INTER_NEAREST)
-    left, right, top, bottom = 70, 110, 40 if title else 20, 70 if level is not None else 50
+    keyed = max(len(truth), len(emerge))  # a row of the truth's key per person, under the alert key
+    left, right, top = 70, 110, 40 if title else 20
+    bottom = (70 if level is not None else 50) + 16 * keyed
     H, W = top + height + bottom, left + width + right
     img = np.full((H, W, 3), 255, np.uint8)
     img[top:top + height, left:left + width] = plot
@@ -136,17 +138,26 @@ def spacetime_image(t: np.ndarray, bearings_deg: np.ndarray, values: np.ndarray,
         cv2.putText(img, f"{k * step:g}", (x - 10, top + height + 18), FONT, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
         k += 1
     cv2.putText(img, "time (s)", (left + width // 2 - 25, top + height + 36), FONT, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
-    if level is not None:
+    y0, x = top + height + 44, left
+    if level is not None:  # the level strip along time, and its key
         lv = np.asarray(level).astype(int)
-        y0 = top + height + 44
         for i in range(len(lv)):
             x_a, x_b = tx(t[i]), tx(t[i + 1]) if i + 1 < len(t) else left + width
             cv2.rectangle(img, (x_a, y0), (max(x_b, x_a + 1), y0 + 8), LEVEL_COLOURS.get(lv[i], GREY), -1)
-        x = left
+        cv2.putText(img, "alert:", (x, y0 + 22), FONT, 0.35, (0, 0, 0), 1, cv2.LINE_AA)
+        x += 40
         for code, name in LEVEL_NAMES.items():
             cv2.rectangle(img, (x, y0 + 14), (x + 8, y0 + 22), LEVEL_COLOURS[code], -1)
             cv2.putText(img, name, (x + 11, y0 + 22), FONT, 0.35, (0, 0, 0), 1, cv2.LINE_AA)
             x += 14 + 8 * len(name)
+    for person in range(keyed):  # the truth's key: its line, then the dashed emergence
+        colour = TRUTH_COLOURS[person % len(TRUTH_COLOURS)]
+        y = y0 + (38 if level is not None else 14) + 16 * person
+        cv2.line(img, (left, y - 4), (left + 14, y - 4), colour, 1, cv2.LINE_AA)
+        for xd in (left + 20, left + 26):
+            cv2.line(img, (xd, y - 8), (xd, y), colour, 1)
+        cv2.putText(img, f"person {person + 1}: true bearing (while hidden) and emergence (dashed)", (left + 34, y),
+                    FONT, 0.35, (0, 0, 0), 1, cv2.LINE_AA)
     # colour bar
     bx = left + width + 20
     bar = diverging(np.linspace(1, -1, height)[:, None] * np.ones((1, 14)))
