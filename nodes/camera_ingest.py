@@ -55,10 +55,13 @@ class CameraIngest(SourceNode):
                               choices=("AUTO", *(f"CAM_{c}" for c in "ABCDEFGHIJ"))),
         "auto_exposure": Param(False, "auto exposure (off: it swamps the 0.1% signal)"),
         "exposure_us": Param(10000, "manual exposure time (us)", min=1, max=1_000_000),
-        "iso": Param(400, "depthai manual sensitivity (ISO)", min=100, max=3200),
+        "iso": Param(400, "depthai manual sensitivity (ISO)", min=100, max=1600),
         "gain": Param(-1.0, "v4l2 manual gain (-1 = leave as the camera has it)", min=-1.0),
         "auto_white_balance": Param(False, "auto white balance (off: locked)"),
         "white_balance_k": Param(5000, "manual white balance (K)", min=1000, max=12000),
+        "lens_position": Param(-1, "focus: -1 = focus once at start, then hold (depthai; v4l2: autofocus off, "
+                               "held where it is); 0.. = that lens position (depthai 0..255 far..near; v4l2: "
+                               "the driver's focus_absolute)", min=-1, max=100000),
         "stall_timeout_s": Param(0.5, "live: no frame for this long -> publish invalid frames", min=0.05, max=60.0),
         "reconnect_min_s": Param(0.5, "first delay before reopening a lost camera", min=0.01, max=60.0),
         "reconnect_max_s": Param(8.0, "longest delay between reopen attempts", min=0.01, max=600.0),

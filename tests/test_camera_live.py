@@ -125,6 +125,7 @@ def test_v4l2_locks_exposure_and_white_balance_and_newest_frame_wins(tmp_path, c
     assert p[cv2.CAP_PROP_EXPOSURE] == 80  # exposure_time_absolute, 100 us units
     assert p[cv2.CAP_PROP_GAIN] == 2.0
     assert p[cv2.CAP_PROP_AUTO_WB] == 0 and p[cv2.CAP_PROP_WB_TEMPERATURE] == 4600
+    assert p[cv2.CAP_PROP_AUTOFOCUS] == 0 and cv2.CAP_PROP_FOCUS not in p  # held where it is
     assert any("refused buffer size" in r.getMessage() for r in caplog.records)
 
     got = []
@@ -241,11 +242,13 @@ class FakeDai:
             def __init__(self, name):
                 fake.calls.append(("DeviceInfo", name))
                 self.name = name
+                self.protocol = "X_LINK_TCP_IP" if name.count(".") == 3 else "X_LINK_ANY_PROTOCOL"
 
         def device(info=None):
             if not fake.attached:
                 raise RuntimeError("No available devices")
             fake.calls.append(("Device", getattr(info, "name", None)))
+            fake.calls.append(("protocol", getattr(info, "protocol", None)))
             return "device"
 
         class Control:
@@ -295,7 +298,9 @@ class FakeDai:
         self.ImgFrame = SimpleNamespace(Type=Type)
         self.node = SimpleNamespace(Camera=Camera)
         self.CameraBoardSocket = SimpleNamespace(CAM_A="CAM_A", CAM_B="CAM_B")
-        self.CameraControl = SimpleNamespace(AutoWhiteBalanceMode=SimpleNamespace(AUTO="AWB_AUTO"))
+        self.CameraControl = SimpleNamespace(AutoWhiteBalanceMode=SimpleNamespace(AUTO="AWB_AUTO"),
+                                             AutoFocusMode=SimpleNamespace(AUTO="AF_AUTO"))
+        self.XLinkProtocol = SimpleNamespace(X_LINK_USB_VSC="X_LINK_USB_VSC")
         self.MessageQueue = SimpleNamespace(QueueException=FakeDai.QueueException)
 
 
@@ -321,10 +326,14 @@ def test_depthai_camera_is_locked_by_default_and_picked_by_serial():
                                   exposure_us=5000, iso=200, white_balance_k=4500, sdk=sdk)
     src.open()
     assert ("DeviceInfo", "18443010D1B0C81200") in sdk.calls and ("Device", "18443010D1B0C81200") in sdk.calls
+    # by MxID over USB only: the SDK's any-protocol search of a named device broadcasts UDP on the network
+    assert ("protocol", "X_LINK_USB_VSC") in sdk.calls
     assert ("build", "CAM_A") in sdk.calls
     assert ("setManualExposure", 5000, 200) in sdk.calls
     assert ("setManualWhiteBalance", 4500) in sdk.calls
-    assert not any(c[0].startswith("setAuto") for c in sdk.calls)
+    assert not any(c[0].startswith(("setAutoExposure", "setAutoWhiteBalance")) for c in sdk.calls)
+    # focused once, then held: the SDK's continuous autofocus hunts, which moves the image
+    assert ("setAutoFocusMode", "AF_AUTO") in sdk.calls and ("setAutoFocusTrigger",) in sdk.calls
     assert ("requestOutput", (960, 540), "NV12", 25.0) in sdk.calls  # NV12: mono8 is its Y plane
     assert ("createOutputQueue", 1, False) in sdk.calls  # one slot, non-blocking: newest wins
     a, b = src.read(), src.read()
@@ -343,5 +352,9 @@ def test_depthai_auto_modes_and_missing_device():
     assert ("setAutoExposureEnable",) in sdk.calls and ("setAutoWhiteBalanceMode", "AWB_AUTO") in sdk.calls
     with pytest.raises(SourceError, match="no DepthAI device is attached with id or address '10.0.0.9'"):
         source_class("depthai")("10.0.0.9", sdk=FakeDai(attached=False)).open()
+    sdk = FakeDai()
+    source_class("depthai")("10.0.0.9", lens_position=120, sdk=sdk).open()  # a PoE camera by address
+    assert ("protocol", "X_LINK_TCP_IP") in sdk.calls and ("setManualFocus", 120) in sdk.calls
+    assert not any(c[0] == "setAutoFocusMode" for c in sdk.calls)
     with pytest.raises(SourceError, match="unknown board socket 'CAM_Z'"):
         source_class("depthai")(board_socket="CAM_Z", sdk=FakeDai()).open()

@@ -26,6 +26,7 @@ camera_ingest:
     gain: -1.0                 # v4l2 gain (-1 = leave as the camera has it)
     auto_white_balance: false
     white_balance_k: 5000
+    lens_position: -1          # focus: -1 = once at start, then held (v4l2: autofocus off); 0.. = that lens position
     stall_timeout_s: 0.5       # live: no frame this long -> invalid frames (downstream UNAVAILABLE)
     reconnect_min_s: 0.5       # lost camera: first retry after this, doubling ...
     reconnect_max_s: 8.0       # ... up to this

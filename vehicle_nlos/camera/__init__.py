@@ -89,7 +89,7 @@ def source_from_config(cfg: Mapping[str, Any], *, timeout_s: float = 0.1) -> Sou
         return source_for_drive(drive_format.load(cfg["drive"]), encoding=encoding, clock=cfg["clock"])
     name = cfg["source"]
     camera = {k: cfg[k] for k in ("width", "height", "fps", "auto_exposure", "exposure_us", "auto_white_balance",
-                                  "white_balance_k")}
+                                  "white_balance_k", "lens_position")}
     if name == "depthai":
         return source_class(name)(cfg["device"], encoding=encoding, board_socket=cfg["board_socket"],
                                   iso=cfg["iso"], replay=cfg["path"], timeout_s=timeout_s, **camera)

@@ -71,13 +71,14 @@ class DepthAISource(Source):
     def __init__(self, device: str = "", *, encoding: str = "mono8", width: int = 1280, height: int = 720,
                  fps: float = 30.0, board_socket: str = "CAM_A", auto_exposure: bool = False,
                  exposure_us: int = 10000, iso: int = 400, auto_white_balance: bool = False,
-                 white_balance_k: int = 5000, replay: str | Path = "", timeout_s: float = 1.0,
-                 sdk: ModuleType | None = None) -> None:
+                 white_balance_k: int = 5000, lens_position: int = -1, replay: str | Path = "",
+                 timeout_s: float = 1.0, sdk: ModuleType | None = None) -> None:
         super().__init__(encoding=encoding)
         self.device = device
         self.width, self.height, self.fps, self.board_socket = width, height, fps, board_socket
         self.auto_exposure, self.exposure_us, self.iso = auto_exposure, exposure_us, iso
         self.auto_white_balance, self.white_balance_k = auto_white_balance, white_balance_k
+        self.lens_position = lens_position
         self.replay = Path(replay) if replay else None
         self.timeout_s = timeout_s
         self._sdk = sdk  # the DepthAI boundary (tests substitute a fake SDK here)
@@ -125,7 +126,12 @@ class DepthAISource(Source):
     def _connect(self, dai: ModuleType):
         """The device by MxID / serial / IP, or the first one; a clear error when there is none."""
         try:
-            return dai.Device(dai.DeviceInfo(self.device)) if self.device else dai.Device()
+            if not self.device:
+                return dai.Device()
+            info = dai.DeviceInfo(self.device)
+            if not is_ip(self.device):  # an MxID keeps ANY_PROTOCOL, whose search broadcasts UDP on the network
+                info.protocol = dai.XLinkProtocol.X_LINK_USB_VSC
+            return dai.Device(info)
         except RuntimeError as exc:
             which = f"with id or address {self.device!r}" if self.device else "(USB)"
             raise SourceError(f"depthai: no DepthAI device is attached {which}; check the cable / "
@@ -146,6 +152,12 @@ class DepthAISource(Source):
             ctrl.setAutoWhiteBalanceMode(dai.CameraControl.AutoWhiteBalanceMode.AUTO)
         else:
             ctrl.setManualWhiteBalance(int(self.white_balance_k))
+        # the SDK's default is continuous autofocus: a lens that hunts moves the image as a jolt would
+        if self.lens_position >= 0:
+            ctrl.setManualFocus(int(self.lens_position))
+        else:  # focus once at start, then hold
+            ctrl.setAutoFocusMode(dai.CameraControl.AutoFocusMode.AUTO)
+            ctrl.setAutoFocusTrigger()
         return cam.requestOutput((self.width, self.height), frame_type, fps=self.fps)
 
     # ------------------------------------------------------------ reading

@@ -38,7 +38,7 @@ class V4L2Source(Source):
     def __init__(self, device: str = "/dev/video0", *, encoding: str = "mono8", width: int = 1280,
                  height: int = 720, fps: float = 30.0, fourcc: str = "MJPG", auto_exposure: bool = False,
                  exposure_us: int = 10000, gain: float | None = None, auto_white_balance: bool = False,
-                 white_balance_k: int = 5000, timeout_s: float = 1.0,
+                 white_balance_k: int = 5000, lens_position: int = -1, timeout_s: float = 1.0,
                  capture_factory: Callable[[str, int], cv2.VideoCapture] | None = None) -> None:
         super().__init__(encoding=encoding)
         if len(fourcc) != 4:
@@ -47,6 +47,7 @@ class V4L2Source(Source):
         self.width, self.height, self.fps, self.fourcc = width, height, fps, fourcc
         self.auto_exposure, self.exposure_us, self.gain = auto_exposure, exposure_us, gain
         self.auto_white_balance, self.white_balance_k = auto_white_balance, white_balance_k
+        self.lens_position = lens_position
         self.timeout_s = timeout_s
         self._factory = capture_factory  # the OpenCV boundary (None: cv2.VideoCapture)
         self._cap: cv2.VideoCapture | None = None
@@ -90,6 +91,9 @@ class V4L2Source(Source):
         wanted.append((cv2.CAP_PROP_AUTO_WB, 1 if self.auto_white_balance else 0, "auto white balance"))
         if not self.auto_white_balance:
             wanted.append((cv2.CAP_PROP_WB_TEMPERATURE, self.white_balance_k, "white balance"))
+        wanted.append((cv2.CAP_PROP_AUTOFOCUS, 0, "autofocus off"))  # a hunting lens moves the image; off: held
+        if self.lens_position >= 0:
+            wanted.append((cv2.CAP_PROP_FOCUS, self.lens_position, "focus"))
         for prop, value, what in wanted:
             if not cap.set(prop, value):
                 self.log.warning("%s: the camera refused %s = %s%s", self.describe(), what, value,
