@@ -117,6 +117,8 @@ class Stabilizer(Node):
         "drive": Param("", "drive.yaml whose corner.image_to_ground is the first frame's homography"),
         "image_to_ground": Param([], "first frame's homography, 9 floats row-major (wins over drive)",
                                  type=list),
+        "image_size": Param([], "[width, height] of the frames image_to_ground is for ([] = not checked; "
+                            "vehicle-nlos calibrate --params writes it)", type=list),
         "rho_min": Param(_R.rho_min, "observation region: inner radius (m) around the corner", min=0.0),
         "rho_max": Param(_R.rho_max, "observation region: outer radius (m)", min=0.01),
         "sample_max_width": Param(0, "binning pixels, sample the ground in 2x2 pixel blocks (4x4, ...) while the "
@@ -145,6 +147,7 @@ class Stabilizer(Node):
         if raster and not lo <= raster <= hi:
             raise self.param_error("sample_raster_m", f"{raster} m", f"0 (bin pixels) or a texel of {lo}-{hi} m")
         self.tracker: Tracker | TrackerProcess | None = None
+        self._blind = False  # live frames of another size than image_size: every patch invalid
         self.sampler: GroundSampler | None = None
         self.frames = 0
         # frames looked ahead, not yet delivered, and whether the tracker process has them (not those
@@ -175,6 +178,15 @@ class Stabilizer(Node):
         return drive_format.load(self.param("drive")).image_to_ground
 
     def _setup(self, shape: tuple[int, int]) -> None:
+        size = self.param("image_size")
+        if size and list(size) != [shape[1], shape[0]]:  # the homography of another frame size: blind, never guessed
+            why = (f"the frames are {shape[1]}x{shape[0]}, image_to_ground is for {size[0]}x{size[1]} "
+                   "(calibrate again at this size)")
+            if not self.executor_live:
+                raise self.param_error("image_size", why, f"[{shape[1]}, {shape[0]}]")
+            self.log.error("every ground patch is invalid: %s", why)
+            self._blind = True
+            return
         if self.process is None:
             self.tracker = Tracker(self.H0, shape, self.config)
         raster = self.param("sample_raster_m")
@@ -226,7 +238,10 @@ class Stabilizer(Node):
         if not msg.valid:
             return None
         if self.tracker is None:
-            self._setup(msg.image.shape[:2])
+            if not self._blind:
+                self._setup(msg.image.shape[:2])
+            if self._blind:  # frames of another size than the calibration's: nothing is tracked
+                return None
             self._catch_up(msg.seq)
         img = msg.image
         return cv2.cvtColor(img, cv2.COLOR_BGR2GRAY) if img.ndim == 3 else img

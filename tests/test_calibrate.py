@@ -78,6 +78,7 @@ def test_calibrate_command_updates_the_drive_and_writes_a_parameter_file(tmp_pat
     np.testing.assert_allclose(apply_homography(H, np.array([[cu, cv], [wu, wv]])), [[0, 0], [0, -2]], atol=1e-9)
     params = yaml.safe_load((tmp_path / "cal.yaml").read_text())["stabilizer"]["ros__parameters"]
     np.testing.assert_allclose(np.reshape(params["image_to_ground"], (3, 3)), H)
+    assert params["image_size"] == [640, 360]  # the frames it is for: the stabiliser refuses others
     assert load_param_file(tmp_path / "cal.yaml")["stabilizer"]["image_to_ground"] == params["image_to_ground"]
     assert main(["calibrate", str(src.path), "--height", "1.3"]) == 2
     assert "needs --pitch" in capsys.readouterr().err

@@ -614,6 +614,47 @@ def test_a_first_homography_that_misses_the_region_fails_a_replay_and_blinds_a_l
     assert seen and not seen[0].valid
 
 
+def test_frames_of_another_size_than_the_calibration_are_never_tracked(moving):
+    """A calibration made at 640x360 and a camera delivering 1280x720 (the live default): the patches
+    were sampled on the wrong floor, and CLEAR / APPROACHING went out. Now a replay is refused and a
+    live graph publishes invalid patches (UNAVAILABLE), once the calibration says its frame size."""
+    from vehicle_nlos.nodes.stabilizer import Stabilizer as Node
+    from vehicle_nlos.runtime import DeterministicExecutor, ThreadedExecutor
+
+    frames, Ht = moving
+    params = {"image_to_ground": Ht[0].ravel().tolist(), "image_size": [W // 2, H // 2], "tracker_process": False}
+    image = msgs.Image(stamp=0.0, seq=0, image=frames[0], encoding="mono8")
+    ex = DeterministicExecutor()
+    ex.add_node(Node("stabilizer", params=params))
+    ex.start()
+    with pytest.raises(ParameterError, match=f"image_size.*frames are {W}x{H}, image_to_ground is for {W // 2}x"):
+        ex.publish("camera/image_raw", image)
+    ex.stop()
+    live = ThreadedExecutor()
+    seen: list[msgs.GroundPatch] = []
+    live.subscribe("/ground/patch", seen.append)
+    live.add_node(Node("stabilizer", params=params))
+    live.start()
+    try:
+        for k in range(3):  # one at a time: a keep-last queue would drop the ones in between
+            live.publish("camera/image_raw", msgs.Image(stamp=k / FPS, seq=k, image=frames[k], encoding="mono8"))
+            deadline = time.monotonic() + 10
+            while len(seen) <= k and time.monotonic() < deadline:
+                time.sleep(0.01)
+    finally:
+        live.shutdown()
+    assert len(seen) == 3 and not any(p.valid for p in seen)
+    ok = dict(params, image_size=[W, H])  # the right size: tracked as without the check
+    ex = DeterministicExecutor()
+    ex.add_node(Node("stabilizer", params=ok))
+    got: list[msgs.GroundPatch] = []
+    ex.subscribe("/ground/patch", got.append)
+    ex.start()
+    ex.publish("camera/image_raw", image)
+    ex.stop()
+    assert got and got[0].valid
+
+
 def test_node_refuses_a_texel_too_fine_to_sample_at_start():
     """``sample_raster_m`` between 0 and 2 mm: a parameter error at start naming the key and the range
     (it was refused at the first frame, as an unusable observation region, in the log only)."""

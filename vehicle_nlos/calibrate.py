@@ -111,12 +111,16 @@ def from_points(pixels: np.ndarray, ground: np.ndarray) -> np.ndarray:
     return H / H[2, 2]
 
 
-def param_file_text(H: np.ndarray) -> str:
-    """The text of a ROS 2 parameter file giving the stabilizer this first-frame homography."""
+def param_file_text(H: np.ndarray, size: tuple[int, int] | None = None) -> str:
+    """The text of a ROS 2 parameter file giving the stabilizer this first-frame homography, and the
+    ``(width, height)`` of the frames it is for (the stabilizer refuses frames of another size)."""
     import yaml
 
-    doc = {"stabilizer": {"ros__parameters": {"image_to_ground": [float(v) for v in np.ravel(H)]}}}
-    return ("# made by vehicle-nlos calibrate: the corner's image_to_ground, row-major\n"
+    params: dict[str, list] = {"image_to_ground": [float(v) for v in np.ravel(H)]}
+    if size is not None:
+        params["image_size"] = [int(size[0]), int(size[1])]
+    doc = {"stabilizer": {"ros__parameters": params}}
+    return ("# made by vehicle-nlos calibrate: the corner's image_to_ground (row-major) and the frame size it is for\n"
             + yaml.safe_dump(doc, default_flow_style=None))
 
 
@@ -184,9 +188,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--params", type=Path, help="also write a stabilizer parameter file for launch/vehicle.launch.yaml")
 
 
-def _check_in_view(args: argparse.Namespace, d, H: np.ndarray) -> None:
+def _check_in_view(args: argparse.Namespace, d, H: np.ndarray) -> tuple[int, int]:
     """The pixels given lie in the drive's frames, and the observation region is in the first frame under
-    ``H`` (what the replay requires): a calibration the replay would refuse is refused here."""
+    ``H`` (what the replay requires): a calibration the replay would refuse is refused here. Returns the
+    frames' (width, height)."""
     from vehicle_nlos import geometry, overlay
 
     h, w = overlay.first_frame(d).shape[:2]
@@ -201,6 +206,7 @@ def _check_in_view(args: argparse.Namespace, d, H: np.ndarray) -> None:
     except GeometryError as exc:
         raise ConfigError(f"the calibration does not show the observation region: {exc}",
                           key="--point" if args.point else "--corner") from None
+    return w, h
 
 
 def run(args: argparse.Namespace) -> int:
@@ -231,7 +237,7 @@ def run(args: argparse.Namespace) -> int:
                           args.yaw, args.roll)
     if not np.all(np.isfinite(H)) or is_singular(H):
         raise GeometryError("the calibration gives no usable homography (not finite or singular)")
-    _check_in_view(args, d, H)
+    size = _check_in_view(args, d, H)
     if not os.access(d.path, os.W_OK):
         raise ConfigError("cannot write the drive file", file=d.path)
     if args.params:
@@ -250,7 +256,7 @@ def run(args: argparse.Namespace) -> int:
         overlay_image = buf.tobytes()
     # every output is known good: write them, the drive last (a failure leaves it as it was)
     if args.params:
-        _write(args.params, param_file_text(H).encode(), "--params")
+        _write(args.params, param_file_text(H, size).encode(), "--params")
     if overlay_image is not None:
         _write(args.overlay, overlay_image, "--overlay")
     try:

@@ -8,6 +8,7 @@ stabilizer:
     # corner.image_to_ground (the launch files pass `drive`)
     drive: ""
     image_to_ground: []
+    image_size: []            # [width, height] image_to_ground is for ([] = not checked; calibrate --params writes it)
     # observation region (geometry.Region): quarter annulus around the corner
     rho_min: 0.3
     rho_max: 3.0
