@@ -183,7 +183,8 @@ NO_OAK = pytest.mark.skipif(depthai_device_attached(), reason="a DepthAI device 
 
 @NO_OAK
 def test_depthai_without_a_device_says_so():
-    with pytest.raises(SourceError, match="no DepthAI device is attached"):
+    """Through the real SDK: no device, or (in a container like this machine's) no USB access at all."""
+    with pytest.raises(SourceError, match="no DepthAI device is attached|USB could not be opened"):
         source_class("depthai")().open()
 
 
@@ -356,5 +357,10 @@ def test_depthai_auto_modes_and_missing_device():
     source_class("depthai")("10.0.0.9", lens_position=120, sdk=sdk).open()  # a PoE camera by address
     assert ("protocol", "X_LINK_TCP_IP") in sdk.calls and ("setManualFocus", 120) in sdk.calls
     assert not any(c[0] == "setAutoFocusMode" for c in sdk.calls)
+    usb = FakeDai(attached=False)
+    usb.Device = lambda info=None: (_ for _ in ()).throw(RuntimeError("Couldn't retrieve all connected devices - "
+                                                                      "status 12"))
+    with pytest.raises(SourceError, match="USB could not be opened: install Luxonis' udev rules"):
+        source_class("depthai")(sdk=usb).open()  # not "check the cable": the device may well be there
     with pytest.raises(SourceError, match="unknown board socket 'CAM_Z'"):
         source_class("depthai")(board_socket="CAM_Z", sdk=FakeDai()).open()

@@ -26,6 +26,7 @@ from __future__ import annotations
 import datetime
 import ipaddress
 import os
+import re
 from pathlib import Path
 from types import ModuleType
 
@@ -133,6 +134,9 @@ class DepthAISource(Source):
                 info.protocol = dai.XLinkProtocol.X_LINK_USB_VSC
             return dai.Device(info)
         except RuntimeError as exc:
+            if re.search(r"status (9|12)\b", str(exc)):  # X_LINK_INSUFFICIENT_PERMISSIONS, X_LINK_INIT_USB_ERROR
+                raise SourceError(f"depthai: USB could not be opened: install Luxonis' udev rules, or, in a "
+                                  f"container, pass it the USB devices (SDK said: {exc})") from None
             which = f"with id or address {self.device!r}" if self.device else "(USB)"
             raise SourceError(f"depthai: no DepthAI device is attached {which}; check the cable / "
                               f"network, or use source 'video' for a file (SDK said: {exc})") from None
