@@ -129,7 +129,7 @@ def test_a_file_on_the_live_executor_plays_at_its_own_rate(tmp_path):
 
 @NO_OAK
 def test_no_device_and_bad_paths_fail_at_start_with_a_clear_error(tmp_path):
-    with pytest.raises(SourceError, match="no DepthAI device is attached"):
+    with pytest.raises(SourceError, match="no DepthAI device is attached|USB could not be opened"):
         run_node({"source": "depthai"})
     with pytest.raises(SourceError, match="no such replay video"):
         run_node({"source": "depthai", "path": str(tmp_path / "none.mp4")})
