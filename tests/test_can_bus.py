@@ -334,6 +334,25 @@ def test_a_bus_that_comes_back_is_used_within_one_alert_cycle():
     sender.close()
 
 
+def test_a_lasting_send_failure_is_warned_about_again(caplog):
+    """The first failure is a warning, then one every WARN_EVERY_S while sends keep failing (only the
+    first was, so minutes without a frame on the bus showed nothing in the log)."""
+    import logging
+
+    from vehicle_nlos.can.bus import WARN_EVERY_S
+
+    bus = FailingBus(open_bus("virtual", "warn-again"))
+    bus.failing = True
+    sender = ResilientSender(lambda: bus, reopen_after=1000)
+    frame = can.Message(arbitration_id=0x2A0, data=bytes(8), is_extended_id=False)
+    with caplog.at_level(logging.WARNING, logger=sender.log.name):
+        for k in range(int(3 * WARN_EVERY_S * 10) + 1):  # 30 s of 10 Hz ticks
+            sender.send(frame, k / 10)
+    warned = [r for r in caplog.records if "CAN send failed" in r.getMessage()]
+    assert len(warned) == 4  # at 0, 10, 20, 30 s
+    sender.close()
+
+
 def test_sender_survives_a_bus_missing_at_start():
     calls = []
 

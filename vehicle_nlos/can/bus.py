@@ -73,6 +73,9 @@ class SendStats:
     last_error: str = ""
 
 
+WARN_EVERY_S = 10.0  # while sends keep failing, a warning this often (the others at DEBUG)
+
+
 class ResilientSender:
     """Send frames on a bus opened by ``opener``; failures are caught, counted and backed off.
 
@@ -98,6 +101,7 @@ class ResilientSender:
         self.stats = SendStats()
         self._consecutive = 0
         self._retry_at = float("-inf")
+        self._warned_at = float("-inf")
         self.bus: can.BusABC | None = None
         try:
             self.bus = opener()
@@ -143,8 +147,12 @@ class ResilientSender:
         self.stats.last_error = f"{type(exc).__name__}: {exc}"
         backoff = min(self.backoff_max_s, self.backoff_initial_s * 2 ** (self._consecutive - 1))
         self._retry_at = now + backoff
-        level = logging.WARNING if self._consecutive == 1 else logging.DEBUG
-        self.log.log(level, "CAN send failed (%d in a row, retry in %.2f s): %s",
+        # the first failure, then a reminder every WARN_EVERY_S while it lasts (an operator watching the log
+        # saw two lines at start-up and nothing while no frame went out for minutes)
+        remind = self._consecutive == 1 or now - self._warned_at >= WARN_EVERY_S
+        if remind:
+            self._warned_at = now
+        self.log.log(logging.WARNING if remind else logging.DEBUG, "CAN send failed (%d in a row, retry in %.2f s): %s",
                      self._consecutive, backoff, self.stats.last_error)
 
     def close(self) -> None:
