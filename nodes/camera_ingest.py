@@ -68,12 +68,15 @@ class CameraIngest(SourceNode):
         "wait_for_device": Param(False, "live: if no camera at start, publish invalid frames and retry"),
     }
 
-    def on_start(self) -> None:
+    def check(self) -> None:
         if len(self.param("fourcc")) != 4:
             raise self.param_error("fourcc", f"{self.param('fourcc')!r}", "4 characters, e.g. MJPG or YUYV")
+        self.source: Source = source_from_config(self.params, timeout_s=POLL_S)  # a drive loaded, nothing opened
+
+    def on_start(self) -> None:
+        self.check()
         self.pub = self.create_publisher("camera/image_raw")
         self.backoff = Backoff(self.param("reconnect_min_s"), self.param("reconnect_max_s"))
-        self.source: Source = source_from_config(self.params, timeout_s=POLL_S)
         self.live = self.source.live
         # a file on the live executor plays at its own rate, as a camera would deliver it (unpaced,
         # the keep-last queues dropped 289 of a drive's 300 frames); replay paces with --realtime

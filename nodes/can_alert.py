@@ -48,7 +48,12 @@ class CanAlert(Node):
                                    "nominal rate", min=0.0, max=1.0),
     }
 
+    def check(self) -> None:
+        if self.param("can_log") and Path(self.param("can_log")).suffix != ".log":
+            raise self.param_error("can_log", repr(self.param("can_log")), "a candump -L file, ending in .log")
+
     def on_start(self) -> None:
+        self.check()
         codec = Codec()
         iface, channel, bitrate = self.param("interface"), self.param("channel"), self.param("bitrate")
         self.writer = self._open_log(self.param("can_log"), channel or "vcan0")
@@ -85,8 +90,6 @@ class CanAlert(Node):
         if not path:
             return None
         target = Path(path)
-        if target.suffix != ".log":
-            raise ConfigError("the CAN log must be a candump -L file", key="can_log", expected="a path ending in .log")
         opened = _LOGS_OPENED.setdefault(self._require_host(), set())
         again = target.resolve() in opened  # a respawn in the same run: go on with the log, not over it
         try:

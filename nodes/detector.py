@@ -62,12 +62,16 @@ class Detector(Node):
                                  min=0.0, max=60.0),
     }
 
-    def on_start(self) -> None:
+    def check(self) -> None:
         try:
-            self.logic = DetectorLogic(DetectorConfig.from_mapping(dict(self.params)))
+            self.config = DetectorConfig.from_mapping(dict(self.params))
         except ParameterError as exc:  # inconsistent values: say which node, and where the value came from
             raise self.param_error(exc.key or "", exc.message.removeprefix("detector: "),
                                    exc.expected or "a consistent detector configuration") from None
+
+    def on_start(self) -> None:
+        self.check()
+        self.logic = DetectorLogic(self.config)
         self.pub = self.create_publisher("nlos/detection")
         self.create_subscription("nlos/profile", self.on_profile)
 

@@ -135,7 +135,7 @@ class Stabilizer(Node):
         **{name: _param(name) for name in _TRACKING},
     }
 
-    def on_start(self) -> None:
+    def check(self) -> None:
         self.H0 = self._first_homography()
         try:
             self.region = Region(self.param("rho_min"), self.param("rho_max"))
@@ -146,6 +146,12 @@ class Stabilizer(Node):
         raster, (lo, hi) = self.param("sample_raster_m"), TEXEL_RANGE_M
         if raster and not lo <= raster <= hi:
             raise self.param_error("sample_raster_m", f"{raster} m", f"0 (bin pixels) or a texel of {lo}-{hi} m")
+        size = self.param("image_size")
+        if size and not (len(size) == 2 and all(isinstance(v, int) and v > 0 for v in size)):
+            raise self.param_error("image_size", f"{size!r}", "[width, height] in pixels, or []")
+
+    def on_start(self) -> None:
+        self.check()
         self.tracker: Tracker | TrackerProcess | None = None
         self._blind = False  # live frames of another size than image_size: every patch invalid
         self.sampler: GroundSampler | None = None

@@ -36,3 +36,19 @@ def test_vehicle_launch_uses_socketcan_and_the_calibration(tmp_path: Path) -> No
     np.testing.assert_allclose(by_name["stabilizer"].param("image_to_ground"), H.ravel())
     assert by_name["camera_ingest"].param("source") == "v4l2"
     assert by_name["camera_ingest"].param("auto_exposure") is False
+
+
+def test_print_refuses_what_the_start_would(capsys) -> None:
+    """`launch --print` passed values each well-typed but unusable together, which the run then refused:
+    it now runs every node's `check` (a drive loaded, nothing opened)."""
+    from vehicle_nlos.cli import main
+
+    launch = str(project_share() / LAUNCH_FILE)
+    drive = f"drive:={project_share() / 'sim_data/parked_approach/drive.yaml'}"
+    assert main(["launch", launch, drive, "--print"]) == 0
+    capsys.readouterr()
+    for override, words in (("detector.warmup_s:=0.5", "settling time"), ("camera_ingest.fourcc:=MJPEG", "fourcc"),
+                            ("stabilizer.rho_min:=3.5", "rho_max 3.0"), ("can_log:=x.txt", ".log")):
+        assert main(["launch", launch, drive, override, "--print"]) == 2, override
+        err = capsys.readouterr().err
+        assert len(err.strip().splitlines()) == 1 and words in err, err

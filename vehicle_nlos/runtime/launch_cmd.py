@@ -45,6 +45,8 @@ def run(args: argparse.Namespace) -> int:
     specs = apply_overrides(load_launch(args.file, launch_args), overrides)
     if args.print_nodes:
         nodes = build(specs, DeterministicExecutor())  # validates every node's parameters (nothing starts)
+        for node in nodes:
+            node.check()  # the values together, as the start would (a drive loaded, no device opened)
         for s, node in zip(specs, nodes):
             print(f"{s.fqn}  ({s.pkg}/{s.exec}{', respawn' if s.respawn else ''})")
             for key, value in sorted(node.params.items()):  # as the node resolved them: defaults included

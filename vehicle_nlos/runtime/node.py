@@ -145,6 +145,10 @@ class Node:
 
     # ------------------------------------------------------------ hooks
 
+    def check(self) -> None:
+        """Refuse parameter values that are each well-typed but unusable together (a `ParameterError`),
+        opening nothing: ``launch --print`` calls it, and a node's ``on_start`` first thing."""
+
     def on_start(self) -> None:
         """Create publishers, subscriptions and timers. Parameters are validated before this."""
 
