@@ -145,6 +145,30 @@ def test_progress_bar_counts_frames_against_the_video_and_ends_on_its_own_line(c
     assert capsys.readouterr().err.startswith("\rbag 7 frames ")
 
 
+def test_a_log_line_during_the_progress_bar_gets_a_line_of_its_own() -> None:
+    """"... 3 s left[INFO] [background]: ..." : a log record on the bar's stream clears its line first."""
+    import io
+    import logging
+
+    from vehicle_nlos.progress import ProgressBar
+
+    stream = io.StringIO()
+    handler = logging.StreamHandler(stream)
+    root = logging.getLogger()
+    root.addHandler(handler)
+    try:
+        bar = ProgressBar("replay", stream=stream)
+        bar(5, 10)
+        logging.getLogger("background").warning("reset")
+        bar(10, 10)
+        bar.close()
+        logging.getLogger("background").warning("after")  # the bar is gone: nothing cleared
+    finally:
+        root.removeHandler(handler)
+    text = stream.getvalue()
+    assert "left\r\x1b[Kreset\n\rreplay [" in text and text.endswith("s left\nafter\n")
+
+
 def test_realtime_is_paced_to_drive_time() -> None:
     """--realtime never runs ahead of the drive's own clock (a lower bound: a slow machine may lag)."""
     result = replay(DRIVE, realtime=True, duration=1.0)
