@@ -187,8 +187,9 @@ class CameraIngest(SourceNode):
     def on_stop(self) -> None:
         if getattr(self, "source", None) is not None:
             st = self.source.stats  # decoded, read-ahead included: a span (--duration) publishes fewer
-            self.log.info("%s: %d frames published; decoded %d, %d invalid, %d dropped", self.source.describe(),
-                          self.published, st.frames, st.invalid, st.dropped)
+            self.log.info("%s: %d frames published; decoded %d (with those before the span and read ahead), "
+                          "%d invalid, %d dropped", self.source.describe(), self.published, st.frames, st.invalid,
+                          st.dropped)
             self.source.close()
 
 
