@@ -149,7 +149,10 @@ def main(argv: list[str] | None = None) -> int:
     print(f"approaching drives detected in time (lead >= {evaluate.LEAD_OK_S} s): "
           f"{m.approaching_in_time}/{m.approaching_total}; with lead >= {TARGET_LEAD_S} s: "
           f"{sum(1 for s in scores if s.approaching and _at_target_lead(s.lead_s))}/{m.approaching_total}")
-    print(f"median lead time: {_f(m.median_lead_s)} s (target >= {TARGET_MEDIAN_LEAD_S} s)")
+    flagged = sum(1 for s in scores if s.approaching and s.lead_s is not None)
+    print(f"median lead time: {_f(m.median_lead_all_s)} s over all {m.approaching_total} approaching drives, "
+          f"one never flagged counted below every lead ('-': more than half never flagged; target >= "
+          f"{TARGET_MEDIAN_LEAD_S} s); {_f(m.median_lead_s)} s over the {flagged} flagged at all")
     print(f"negative drives clean: {m.negatives_clean}/{m.negatives_total}; "
           f"false alerts: {m.false_alerts_per_min:.2f} /min")
     print(f"bearing error at first alert: median {_f(m.median_bearing_error_deg, '{:.1f}')} deg, "

@@ -4,7 +4,7 @@ For every drive under ``sim_data/`` whose truth.json has per-frame homographies 
 parked camera shakes, so those are scored too), prints (default settings, then the measured alternatives):
 
 - corner pixel error: median and 95th percentile over the frames where the corner is
-  inside the image (px), and at the last frame ("drift" after 10 s, or at the end of
+  inside the image (px), and at the last frame ("drift" after 10 s, or at the last frame with the corner in view of
   a shorter drive);
 - ground error over the observation region (rho 0.3-3 m, psi 0-90 deg): the ground
   distance between where the estimate and the truth put the pixels of the region,
@@ -122,10 +122,15 @@ def score(frames, truth, H0, cfg: StabConfig, fps: float) -> dict:
         valid.append(r.valid)
         inview.append(0 <= c[0] < w and 0 <= c[1] < h)
     ce, ge, iv = np.array(ce), np.array(ge), np.array(inview)
+    # drift: at 10 s, or at the last frame before it where the corner is in the image (the moving drives
+    # last 7-9 s, and on some the corner has left the image by the end: 372 px there meant nothing)
     k10 = min(len(frames), int(round(10 * fps))) - 1
+    seen = np.flatnonzero(iv[: k10 + 1])
+    k_drift = int(seen[-1]) if seen.size else k10
     return {"corner_med": np.median(ce[iv]), "corner_p95": np.percentile(ce[iv], 95),
             "ground_med": np.median(ge), "ground_p95": np.percentile(ge, 95), "ground_max": np.median(gmax),
-            "drift": ce[k10], "drift_t": k10 / fps, "valid": np.mean(valid), "inview": iv.mean()}
+            "drift": ce[k_drift], "drift_t": k_drift / fps, "valid": np.mean(valid), "inview": iv.mean(),
+            "corner_errors": ce[iv]}
 
 
 START_FRAMES = (0, 3, 7, 10, 14, 17)
@@ -137,7 +142,9 @@ def spread(frames, truth, H0, fps: float, cfg: StabConfig) -> dict:
     """Settings scored from several start frames: figure -> list over START_FRAMES."""
     M = H0 @ np.linalg.inv(truth[0])
     runs = [score(frames[k:], truth[k:], M @ truth[k], cfg, fps) for k in START_FRAMES]
-    return {key: [r[key] for r in runs] for key in ("corner_med", "corner_p95", "ground_med")}
+    out = {key: [r[key] for r in runs] for key in ("corner_med", "corner_p95", "ground_med")}
+    out["corner_errors"] = np.concatenate([r["corner_errors"] for r in runs])
+    return out
 
 
 def sim_drives(names: list[str] | None) -> list[Path]:
@@ -207,11 +214,15 @@ def native_summary(drives: list[Path], size: tuple[int, int]) -> None:
 
 
 def summary(sps: list[dict]) -> str:
-    """Geometric mean over drives of each figure's mean over the start frames."""
+    """Geometric mean over drives of each figure's mean over the start frames; and the corner error's
+    median and p95 over every frame of every drive and start pooled (the issue's "median and 95th
+    percentile", read over frames: a drive's p95 over 1.5 px can hide in the geometric mean)."""
     def gmean(key: str) -> float:
         return float(np.exp(np.mean([np.log(max(np.mean(sp[key]), 1e-3)) for sp in sps])))
+    pooled = np.concatenate([sp["corner_errors"] for sp in sps])
     return (f"corner px median {gmean('corner_med'):.2f} p95 {gmean('corner_p95'):.2f} | "
-            f"ground cm rms median {gmean('ground_med'):.2f}")
+            f"ground cm rms median {gmean('ground_med'):.2f} | corner px over all frames pooled: median "
+            f"{np.median(pooled):.2f} p95 {np.percentile(pooled, 95):.2f}")
 
 
 def upscale_video(frames: list[np.ndarray], size: tuple[int, int], fps: float, path: Path) -> None:

@@ -767,6 +767,9 @@ def main() -> int:
     print("targets:")
     for text, ok in verdicts:
         print(f"  {verdict(ok)}  {text}")
+    if memory_line is None:  # the issue names it: say it was not measured, rather than leave it out
+        print("  ----  memory flat within 10% between minute 1 and 10: not measured in this run"
+              + (" (--skip-memory)" if args.skip_memory else " (fewer than 2 samples)"))
     return 0 if all(ok for _, ok in verdicts) else 1
 
 

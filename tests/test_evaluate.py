@@ -109,6 +109,9 @@ def test_summary_figures(tmp_path):
     s = evaluate.summarize(scores)
     assert (s.approaching_in_time, s.approaching_total) == (1, 3)
     assert s.median_lead_s == pytest.approx(1.4)
+    assert s.median_lead_all_s == pytest.approx(0.3)  # the never-flagged c counts below every lead
+    more_missed = scores + [score("d", True, None, None, 0, 0.1)]
+    assert evaluate.summarize(more_missed).median_lead_all_s is None  # the median is a drive never flagged
     assert (s.negatives_clean, s.negatives_total) == (1, 2)
     assert s.false_alerts_per_min == pytest.approx(1.0)
     assert s.median_bearing_error_deg == pytest.approx(2.0) and s.max_bearing_error_deg == 3.0

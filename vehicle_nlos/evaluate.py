@@ -198,7 +198,8 @@ class Summary:
 
     approaching_in_time: int
     approaching_total: int
-    median_lead_s: float | None
+    median_lead_s: float | None  # over the approaching drives flagged at all
+    median_lead_all_s: float | None  # over all of them, a drive never flagged below every lead (None: over half)
     negatives_clean: int
     negatives_total: int
     false_alerts_per_min: float  # over all negative drive time
@@ -217,9 +218,20 @@ def summarize(scores: list[DriveScore]) -> Summary:
     return Summary(
         approaching_in_time=sum(s.detected_in_time for s in app), approaching_total=len(app),
         median_lead_s=statistics.median(leads) if leads else None,
+        median_lead_all_s=_median_counting_misses(leads, len(app)),
         negatives_clean=sum(s.clean for s in neg), negatives_total=len(neg),
         false_alerts_per_min=sum(s.approach_episodes for s in neg) / neg_min if neg_min > 0 else 0.0,
         median_bearing_error_deg=statistics.median(errs) if errs else None,
         max_bearing_error_deg=max(errs) if errs else None,
         max_gap_s=max((s.max_gap_s for s in scores), default=0.0),
         mean_frac_unavailable=statistics.fmean([s.frac_unavailable for s in scores]) if scores else 0.0)
+
+
+def _median_counting_misses(leads: list[float], total: int) -> float | None:
+    """The median lead of ``total`` drives of which those not in ``leads`` were never flagged (a lead
+    below every other): None when that median is one of those."""
+    if not total:
+        return None
+    ranked = [-math.inf] * (total - len(leads)) + sorted(leads)
+    mid = ranked[(total - 1) // 2], ranked[total // 2]
+    return None if -math.inf in mid else (mid[0] + mid[1]) / 2.0
