@@ -156,6 +156,17 @@ def test_cli_renders_every_scenario_of_a_root_with_a_progress_bar(tmp_path, caps
     ("expect: negative\nvehicle: {speed: [[0, fast]]}\n", "vehicle.speed[0]"),
     ("expect: negative\nfps: -3\n", "fps"),
     ("expect: negative\nside: up\n", "side"),
+    # values that raised deep in the renderer (ZeroDivisionError, OverflowError, an x264 traceback)
+    ("expect: negative\nfps: .nan\n", "fps"),
+    ("expect: negative\nfps: 2000\n", "fps"),  # a drive replay refuses
+    ("expect: negative\ncamera: {hfov_deg: 0}\n", "camera.hfov_deg"),
+    ("expect: negative\nfloor: {texel: 0}\n", "floor.texel"),
+    ("expect: negative\nfloor: {extent: [5, -5, 0, 10]}\n", "floor.extent"),
+    ("expect: negative\nsensor: {gamma: 0}\n", "sensor.gamma"),
+    ("expect: negative\ncodec: {preset: turbo}\n", "codec.preset"),
+    ("expect: negative\ncalibration_error: {angle_deg: -1}\n", "calibration_error.angle_deg"),
+    ("expect: approach\npeople: [{radius: 0.3}]\n", "people[0].path"),  # a person without a path
+    ("expect: approach\npeople: [{path: [[0, -5, 2], [5, 0, 2]], radius: 0}]\n", "people[0].radius"),
 ])
 def test_scenario_errors_name_the_key(tmp_path, text, key):
     path = tmp_path / "s.yaml"

@@ -35,6 +35,7 @@ people's positions and bearings in the corner frame are unchanged.
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -42,6 +43,7 @@ from typing import Any
 import yaml
 
 from vehicle_nlos import yamlio
+from vehicle_nlos.drive import MAX_FPS, MIN_FPS
 from vehicle_nlos.errors import ConfigError
 from vehicle_nlos.sim.camera import CameraSpec, VehiclePath, Vibration
 from vehicle_nlos.sim.codec import CODECS, CodecSpec
@@ -86,7 +88,8 @@ class Scenario:
 
 
 def _number(value: Any, file: Path, key: str, *, integer: bool = False, positive: bool = False) -> float:
-    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and (not integer or isinstance(value, int))
+    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and (not integer or isinstance(value, int)) \
+        and math.isfinite(value)
     if ok and positive and value <= 0:
         ok = False
     if not ok:
@@ -94,6 +97,17 @@ def _number(value: Any, file: Path, key: str, *, integer: bool = False, positive
         raise ConfigError(f"malformed value {value!r}", file=file, key=key,
                           expected=f"a positive {kind}" if positive else f"a {kind}")
     return int(value) if integer else float(value)
+
+
+X264_PRESETS = ("ultrafast", "superfast", "veryfast", "faster", "fast", "medium", "slow", "slower", "veryslow",
+                "placebo")
+
+
+def _ranges(file: Path, checks: list[tuple[str, bool, str]]) -> None:
+    """The first ``(key, ok, expected)`` not ok, as the one error (a zero texel was a ZeroDivisionError)."""
+    for key, ok, expected in checks:
+        if not ok:
+            raise ConfigError("value out of range", file=file, key=key, expected=expected)
 
 
 def _table(value: Any, width: int, file: Path, key: str) -> tuple[tuple[float, ...], ...]:
@@ -133,6 +147,10 @@ def _section(doc: dict, key: str, cls: type, file: Path, special: dict[str, Any]
             else:
                 kwargs[name] = _number(v, file, f"{key}.{k}", integer=isinstance(default, int) and
                                        not isinstance(default, bool))
+    missing = [f.name for f in fields.values() if f.init and f.name not in kwargs
+               and f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING]
+    if missing:
+        raise ConfigError("missing required key", file=file, key=f"{key}.{missing[0]}")
     return cls(**kwargs)
 
 
@@ -140,11 +158,13 @@ def load_scenario(path: str | Path) -> Scenario:
     """Read and validate a scenario file."""
     file = Path(path)
     try:
-        doc = yamlio.safe_load(file.read_text())
+        doc = yamlio.safe_load(file.read_text(encoding="utf-8"), unique_keys=True)
     except FileNotFoundError:
         raise ConfigError("no such scenario file", file=file) from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"cannot read it: {exc}", file=file) from None
     except yaml.YAMLError as exc:
-        raise ConfigError(f"not valid YAML: {exc}", file=file) from None
+        raise ConfigError(f"not valid YAML: {yamlio.where(exc)}", file=file) from None
     if not isinstance(doc, dict):
         raise ConfigError("top level is not a mapping", file=file, expected="a scenario mapping")
     known = {"name", "expect", "description", "seed", "duration_s", "fps", "side", "camera", "vehicle", "vibration",
@@ -159,7 +179,7 @@ def load_scenario(path: str | Path) -> Scenario:
     if side not in SIDES:
         raise ConfigError(f"malformed value {side!r}", file=file, key="side", expected=" or ".join(SIDES))
     name = doc.get("name", file.stem)
-    if not isinstance(name, str) or not name or "/" in name:
+    if not isinstance(name, str) or not name or "/" in name or name in (".", ".."):
         raise ConfigError(f"malformed value {name!r}", file=file, key="name", expected="a file-name-safe string")
 
     camera = _section(doc, "camera", CameraSpec, file)
@@ -184,7 +204,7 @@ def load_scenario(path: str | Path) -> Scenario:
         raise ConfigError("malformed section", file=file, key="people", expected="a list of people")
     people = []
     for i, raw in enumerate(people_raw):
-        person = _section({"p": raw}, "p", PersonSpec, file,
+        person = _section({f"people[{i}]": raw}, f"people[{i}]", PersonSpec, file,
                           special={"path": lambda v, k, i=i: _table(v, 3, file, f"people[{i}].path")})
         if not person.path:
             raise ConfigError("missing path", file=file, key=f"people[{i}].path", expected="[[t, x, y], ...]")
@@ -207,9 +227,29 @@ def load_scenario(path: str | Path) -> Scenario:
         raise ConfigError(f"width {camera.width} with H.264", file=file, key="camera.width",
                           expected="a multiple of 64 for H.264 (or codec ffv1)")
     calib = _section(doc, "calibration_error", CalibrationError, file)
+    fps = _number(doc.get("fps", 30.0), file, "fps", positive=True)
+    _ranges(file, [
+        ("fps", MIN_FPS <= fps <= MAX_FPS, f"{MIN_FPS:g} to {MAX_FPS:g} frames/s, as a drive may have"),
+        ("camera.hfov_deg", 0 < camera.hfov_deg < 180, "0 < deg < 180"),
+        ("camera.mount_height", camera.mount_height > 0, "> 0 m"),
+        ("floor.texel", floor.texel > 0, "> 0 m"),
+        ("floor.extent", floor.extent[0] < floor.extent[1] and floor.extent[2] < floor.extent[3],
+         "[X0, X1, Y0, Y1] with X0 < X1 and Y0 < Y1"),
+        ("clouds.amplitude", scene.clouds >= 0, ">= 0"),
+        *[(f"people[{i}].{k}", getattr(person, k) > 0, "> 0 m") for i, person in enumerate(people)
+          for k in ("radius", "height")],
+        ("sensor.full_well", sensor.full_well > 0, "> 0 electrons"),
+        ("sensor.gamma", sensor.gamma > 0, "> 0"),
+        ("sensor.read_noise", sensor.read_noise >= 0, ">= 0 electrons"),
+        ("sensor.drift_period_s", sensor.drift_period_s > 0, "> 0 s"),
+        ("codec.crf", 0 <= codec.crf <= 51, "0..51"),
+        ("codec.preset", codec.preset in X264_PRESETS, " or ".join(X264_PRESETS)),
+        ("calibration_error.angle_deg", calib.angle_deg >= 0, ">= 0 deg"),
+        ("calibration_error.height", calib.height >= 0, ">= 0 m"),
+    ])
     return Scenario(name=name, expect=expect, description=str(doc.get("description", "")), side=side,
                     seed=int(_number(doc.get("seed", 1), file, "seed", integer=True)),
                     duration_s=_number(doc.get("duration_s", 10.0), file, "duration_s", positive=True),
-                    fps=_number(doc.get("fps", 30.0), file, "fps", positive=True),
+                    fps=fps,
                     camera=camera, vehicle=vehicle, vibration=vibration, scene=scene, sensor=sensor,
                     codec=codec, calibration_error=calib, source=file)
