@@ -11,18 +11,18 @@ side: left                     # the corner's side of the road; right: the mirro
 camera:    {width: 640, height: 360, hfov_deg: 70, mount_height: 1.3, yaw_deg: 30, pitch_deg: 14, roll_deg: 0}
 vehicle:   {x: 2.5, y0: -5.0, speed: [[0, 0.0]]}         # [t, v] knots, v linear between
 vibration: {angle_deg: 0.02, height: 0.0005, speed_gain: 0.3}
-lighting:  {sky: 1.0, horizon: 0.3, skyline_deg: 25, wall: 0.35, wall_height: 12}
+lighting:  {sky: 1.0, horizon: 0.2, skyline_deg: 12, wall: 0.3, wall_height: 12}
 floor:     {albedo: 0.25, contrast: 0.12, grain: 0.06, sidewalk_width: 2.0, sidewalk_albedo: 0.3,
             joint_spacing: 0.5, lane_line_x: 0, texel: 0.01, extent: [-12, 12, -24, 16]}
 clouds:    {amplitude: 0.0, period_s: 6.0}
-people:    [{path: [[0, -9.8, 1.3], [10, 4.2, 1.3]], radius: 0.22, height: 1.7, radiance: 0.15}]
+people:    [{path: [[0, -9.8, 1.3], [10, 4.2, 1.3]], radius: 0.22, height: 1.7, radiance: 0.1}]
 sensor:    {full_well: 7000, read_noise: 5, exposure: 1.0, gamma: 2.2, exposure_drift: 0, drift_period_s: 4}
 codec:     {name: h264, crf: 20, preset: medium}                 # or {name: ffv1} (lossless)
 calibration_error: {angle_deg: 0.15, height: 0.02}               # error of drive.yaml's homography
 ```
 
-Every section and key is optional; an unknown key or a value of the wrong kind is
-a `ConfigError` naming the file and the key.
+Every section and key is optional (a person's ``path`` excepted); an unknown key, a value of
+the wrong kind or one the renderer cannot use is a `ConfigError` naming the file and the key.
 
 ``side: right`` renders the mirror image of the same scene: a corner on the right of
 the road, the camera yawed right toward it. Every frame is the left-hand frame flipped
