@@ -183,7 +183,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--corner", help="pixel U,V of the foot of the corner edge")
     p.add_argument("--wall", help="pixel U,V on the base of the visible wall")
     p.add_argument("--point", action="append", default=[], metavar="U,V,X,Y",
-                   help="a pixel and its corner-frame floor position (m); give four or more")
+                   help="a pixel and its corner-frame floor position (m); give four or more "
+                        "(a value starting with '-' is written --point=-1,2,3,4, as for any option)")
     p.add_argument("--overlay", type=Path, help="write the first frame with the region drawn in")
     p.add_argument("--params", type=Path, help="also write a stabilizer parameter file for launch/vehicle.launch.yaml")
 
