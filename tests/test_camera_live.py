@@ -236,6 +236,8 @@ class FakeDai:
     def __init__(self, frames=(), attached=True):
         self.calls: list[tuple] = []
         self.attached = attached
+        self.quiet = False
+        self.running = True
         self.queue_frames = list(frames)
         fake = self
 
@@ -260,6 +262,8 @@ class FakeDai:
             def get(self, timeout):
                 if fake.queue_frames:
                     return fake.queue_frames.pop(0)
+                if fake.quiet:  # nothing within the timeout (the SDK returns None)
+                    return None
                 raise FakeDai.QueueException("MessageQueue was closed")
 
         class Output:
@@ -292,7 +296,7 @@ class FakeDai:
                 fake.calls.append(("stop",))
 
             def isRunning(self):
-                return True
+                return fake.running
 
         Type = SimpleNamespace(NV12="NV12", BGR888i="BGR888i", GRAY8="GRAY8")
         self.DeviceInfo, self.Device, self.Pipeline = DeviceInfo, device, Pipeline
@@ -344,6 +348,20 @@ def test_depthai_camera_is_locked_by_default_and_picked_by_serial():
         src.read()  # the queue closed: the device is gone
     src.close()
     assert ("stop",) in sdk.calls
+
+
+def test_depthai_device_that_stops_without_closing_its_queue_is_lost():
+    """A live read that times out asks the pipeline: a stopped one is a lost device (reconnected by
+    camera_ingest), not a camera that is slow, which would stay 'stalled' for good."""
+    sdk = FakeDai()
+    src = source_class("depthai")(sdk=sdk)
+    src.open()
+    sdk.quiet = True
+    assert src.read() is None  # running, nothing yet: ask again
+    sdk.running = False
+    with pytest.raises(DeviceLost, match="pipeline stopped"):
+        src.read()
+    src.close()
 
 
 def test_depthai_auto_modes_and_missing_device():

@@ -177,8 +177,12 @@ class DepthAISource(Source):
                 raise DeviceLost(f"{self.describe()}: the device stopped delivering ({exc})") from None
             if msg is not None:
                 break
-            if self.replay is None or not self._pipeline.isRunning():
-                return None  # live: nothing within timeout_s, ask again; replay: finished
+            if self.replay is None:
+                if not self._pipeline.isRunning():  # the device went away without closing the queue
+                    raise DeviceLost(f"{self.describe()}: the pipeline stopped running")
+                return None  # live: nothing within timeout_s, ask again
+            if not self._pipeline.isRunning():
+                return None  # replay: finished
         seq = int(msg.getSequenceNum())
         dropped = max(seq - self._last_seq - 1, 0) if self._last_seq >= 0 else 0
         self._last_seq = seq
