@@ -141,6 +141,35 @@ def test_v4l2_locks_exposure_and_white_balance_and_newest_frame_wins(tmp_path, c
     assert sum(f.dropped for f in got[1:]) == got[-1].seq - got[0].seq - (len(got) - 1) > 0
 
 
+def test_v4l2_close_never_releases_the_camera_under_a_read_that_hangs(tmp_path, caplog):
+    """A hung device: close() gives up waiting for the grab thread's read, and the thread releases the
+    capture when that read returns (releasing it under the read could crash OpenCV)."""
+    import threading
+
+    gate = threading.Event()
+
+    class Hanging(FakeV4L2Capture):
+        def read(self):
+            if self.k >= 3:
+                gate.wait(10)  # the device hangs in this read
+            return super().read()
+
+    made = []
+    src = source_class("v4l2")(str(tmp_path / "video0"),
+                               capture_factory=lambda d, api: made.append(Hanging(d, api)) or made[-1])
+    src.close_wait_s = 0.2
+    src.open()
+    while made[0].k < 3:
+        time.sleep(0.01)
+    src.close()
+    assert not made[0].released and "still in a read" in caplog.text
+    gate.set()
+    deadline = time.monotonic() + 5
+    while not made[0].released and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert made[0].released
+
+
 def test_v4l2_refused_exposure_lock_is_logged_and_unplug_raises_device_lost(tmp_path, caplog):
     cap = FakeV4L2Capture("x", cv2.CAP_V4L2, frames_before_unplug=3, refuse={cv2.CAP_PROP_AUTO_EXPOSURE})
     src = source_class("v4l2")(str(tmp_path / "video0"), capture_factory=lambda d, a: cap, timeout_s=0.5)

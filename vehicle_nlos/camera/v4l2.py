@@ -34,6 +34,7 @@ class V4L2Source(Source):
 
     name = "v4l2"
     live = True
+    close_wait_s = 2.0  # close() waits this long for the grab thread's read to return
 
     def __init__(self, device: str = "/dev/video0", *, encoding: str = "mono8", width: int = 1280,
                  height: int = 720, fps: float = 30.0, fourcc: str = "MJPG", auto_exposure: bool = False,
@@ -103,12 +104,20 @@ class V4L2Source(Source):
 
     def _grab_loop(self) -> None:
         """Read frames as fast as the device delivers; a failed read means the device is gone."""
-        assert self._cap is not None
+        cap = self._cap
+        assert cap is not None
+        try:
+            self._grab(cap)
+        finally:
+            if self._stop.is_set() and self._cap is None:  # closed while this thread was reading: release here
+                cap.release()
+
+    def _grab(self, cap: cv2.VideoCapture) -> None:
         seq = 0
         failures = 0
         while not self._stop.is_set():
             try:
-                ok, img = self._cap.read()
+                ok, img = cap.read()
             except cv2.error:
                 ok = False
             if not ok:
@@ -133,9 +142,14 @@ class V4L2Source(Source):
 
     def _close(self) -> None:
         self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=2.0)
-            self._thread = None
+        thread, self._thread = self._thread, None
+        if thread is not None:
+            thread.join(timeout=self.close_wait_s)
+            if thread.is_alive():  # stuck in a read of a hung device: releasing under it could crash OpenCV
+                self.log.warning("%s: the grab thread is still in a read; it releases the camera when it returns",
+                                 self.describe())
+                self._cap = None
+                return
         if self._cap is not None:
             self._cap.release()
             self._cap = None
