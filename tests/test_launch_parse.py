@@ -68,6 +68,8 @@ def test_declared_args_for_show_args(tmp_path):
     f = write(tmp_path, "main.launch.yaml", MAIN)
     args = declared_args(f)
     assert [(a.name, a.default, a.description) for a in args] == [("gain", "2.5", "a gain"), ("mode", None, "")]
+    grouped = write(tmp_path, "g.launch.yaml", "launch:\n- arg: {name: a}\n- group:\n  - arg: {name: b, default: '1'}\n")
+    assert [(a.name, a.default) for a in declared_args(grouped)] == [("a", None), ("b", "1")]  # b was left out
 
 
 def test_parameter_overrides_from_the_command_line(tmp_path):

@@ -299,15 +299,22 @@ def load_launch(path: str | Path, args: Mapping[str, str] | Iterable[str] | None
 
 
 def declared_args(path: str | Path) -> list[ArgSpec]:
-    """The ``arg`` actions at the top level of a launch file (defaults unsubstituted)."""
+    """The ``arg`` actions of a launch file, at its top level and in its groups (defaults unsubstituted;
+    not those of included files, whose paths may depend on the arguments)."""
     path = Path(path)
-    out = []
-    for i, item in enumerate(_read(path.resolve())):
-        if isinstance(item, dict) and list(item) == ["arg"]:
-            body = _fields(item["arg"], "arg", path, f"launch[{i}].arg")
-            default = body.get("default")
-            out.append(ArgSpec(str(body["name"]), None if default is None else str(default),
-                               str(body.get("description", ""))))
+    out: list[ArgSpec] = []
+
+    def walk(actions: list[Any], where: str) -> None:
+        for i, item in enumerate(actions):
+            if isinstance(item, dict) and list(item) == ["arg"]:
+                body = _fields(item["arg"], "arg", path, f"{where}[{i}].arg")
+                default = body.get("default")
+                out.append(ArgSpec(str(body["name"]), None if default is None else str(default),
+                                   str(body.get("description", ""))))
+            elif isinstance(item, dict) and list(item) == ["group"] and isinstance(item["group"], list):
+                walk(item["group"], f"{where}[{i}].group")
+
+    walk(_read(path.resolve()), "launch")
     return out
 
 
