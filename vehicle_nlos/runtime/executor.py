@@ -598,6 +598,11 @@ class ThreadedExecutor(Executor):
                 for sig, handler in restore.items():
                     signal.signal(sig, handler)
 
+    @property
+    def stopping(self) -> bool:
+        """A stop was asked for (a signal, `shutdown`, the end of ``run``'s time): it is or has been stopping."""
+        return self._stop.is_set()
+
     def shutdown(self) -> None:
         """Stop every thread (each calls its node's ``on_stop``) within ``shutdown_timeout_s``."""
         if self._frozen:
