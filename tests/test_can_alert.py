@@ -179,7 +179,8 @@ def test_status_reports_rate_pixels_noise_and_stabilisation(codec):
     assert not any(v for k, v in status.items() if k.startswith("FAULT_"))
     assert logic.status(44 / FPS) == CanStatus(stamp=44 / FPS, seq=44, valid=True, level=AlertLevel.CLEAR,
                                                frames_sent=2, send_errors=0, faults=Fault.NONE,
-                                               frame_rate=pytest.approx(30.0))
+                                               frame_rate=pytest.approx(30.0), stab_state=StabState.STATIC,
+                                               n_pixels=123456, noise=pytest.approx(2.34))  # NLOS_STATUS's too (unquantised)
 
 
 def _feed(logic: CanAlertLogic, t0: float, t1: float, fps: float, level: AlertLevel = AlertLevel.MOTION) -> float:
@@ -350,6 +351,7 @@ def test_status_of_a_silent_camera_does_not_repeat_the_last_frame(codec):
     _, silent = rec.statuses()[-1]
     assert silent["FAULT_NO_FRAMES"] == 1 and silent["STAB_STATE"] == "LOST"
     assert silent["PIXEL_COUNT"] == 0 and silent["NOISE"] == "UNKNOWN" and silent["FRAME_RATE"] == 0
+    assert logic.status(4.0).stab_state == StabState.LOST and logic.status(4.0).n_pixels == 0  # the topic alike
 
 
 # ---------------------------------------------------------------- the node in the executor

@@ -11,6 +11,7 @@ treat them as read-only.
 from __future__ import annotations
 
 import enum
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -174,3 +175,6 @@ class CanStatus(Message):
     send_errors: int = 0
     faults: Fault = Fault.NONE
     frame_rate: float = 0.0
+    stab_state: StabState = StabState.INIT  # as NLOS_STATUS says them (LOST, 0, NaN while the camera is silent)
+    n_pixels: int = 0
+    noise: float = math.nan

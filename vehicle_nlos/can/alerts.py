@@ -150,14 +150,12 @@ class CanAlertLogic:
     def on_status_tick(self, now: float) -> None:
         """The periodic NLOS_STATUS."""
         _, faults = self.assess(now, STATUS)
-        det = self._det
-        fresh = det is not None and not self._stale(now)
-        state = det.stab_state if fresh else StabState.INIT if det is None else StabState.LOST
+        state, pixels, noise = self._health(now)
         signals: dict[str, float | int | str] = {
             "STAB_STATE": int(state),
             "FRAME_RATE": self._clip(STATUS, "FRAME_RATE", self.frame_rate(now)),
-            "PIXEL_COUNT": self._clip(STATUS, "PIXEL_COUNT", det.n_pixels if fresh else 0),
-            "NOISE": self._noise(det.noise if fresh else math.nan),
+            "PIXEL_COUNT": self._clip(STATUS, "PIXEL_COUNT", pixels),
+            "NOISE": self._noise(noise),
             "SEND_ERRORS": int(self._clip(STATUS, "SEND_ERRORS", self.send_errors)),
         }
         for bit in Fault:  # single bits only; the DBC has one signal per bit
@@ -216,13 +214,26 @@ class CanAlertLogic:
     def _stale(self, now: float) -> bool:
         return now - self._det_arrival > self.detection_timeout()
 
+    def _health(self, now: float) -> tuple[StabState, int, float]:
+        """Stabiliser state, pixel count and noise as NLOS_STATUS reports them: the last detection's while
+        frames come, LOST / 0 / unknown once the camera is silent (INIT before any)."""
+        det = self._det
+        if det is None:
+            return StabState.INIT, 0, math.nan
+        if self._stale(now):
+            return StabState.LOST, 0, math.nan
+        return StabState(int(det.stab_state)), int(det.n_pixels), float(det.noise)
+
     def status(self, now: float) -> CanStatus:
-        """The ``nlos/can_status`` message: what was sent and how the bus is doing."""
+        """The ``nlos/can_status`` message: what was sent, how the bus is doing, and NLOS_STATUS's health
+        figures (the recording's one place for them)."""
         level, faults = self.assess(now, ALERT)
         det = self._det
+        state, pixels, noise = self._health(now)
         return CanStatus(stamp=now, seq=det.seq if det is not None else 0, valid=level != AlertLevel.UNAVAILABLE,
                          level=level, frames_sent=self.frames_sent, send_errors=self.send_errors,
-                         faults=faults, frame_rate=self.frame_rate(now))
+                         faults=faults, frame_rate=self.frame_rate(now), stab_state=state, n_pixels=pixels,
+                         noise=noise)
 
     # ------------------------------------------------------------ frames
 
