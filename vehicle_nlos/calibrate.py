@@ -189,25 +189,22 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--params", type=Path, help="also write a stabilizer parameter file for launch/vehicle.launch.yaml")
 
 
-def _check_in_view(args: argparse.Namespace, d, H: np.ndarray) -> tuple[int, int]:
-    """The pixels given lie in the drive's frames, and the observation region is in the first frame under
-    ``H`` (what the replay requires): a calibration the replay would refuse is refused here. Returns the
-    frames' (width, height)."""
-    from vehicle_nlos import geometry, overlay
+def _check_in_view(pixels: list[tuple[float, float]], key: str, shape: tuple[int, ...], video: str,
+                   H: np.ndarray) -> None:
+    """The ``pixels`` given (with ``key``) lie in the drive's frames of ``shape``, and the observation
+    region is in the first frame under ``H`` (what the replay requires): a calibration the replay would
+    refuse is refused here."""
+    from vehicle_nlos import geometry
 
-    h, w = overlay.first_frame(d).shape[:2]
-    named = [("--point", p.split(",")[:2]) for p in args.point or []] or \
-        [(f"--{n}", getattr(args, n).split(",")) for n in ("corner", "wall")]
-    for key, (u, v) in ((k, map(float, uv)) for k, uv in named):
+    h, w = shape[:2]
+    for u, v in pixels:
         if not (0 <= u <= w - 1 and 0 <= v <= h - 1):
-            raise ConfigError(f"pixel {u:g},{v:g} is outside the {w}x{h} frames of {d.video.name}", key=key,
+            raise ConfigError(f"pixel {u:g},{v:g} is outside the {w}x{h} frames of {video}", key=key,
                               expected=f"0..{w - 1}, 0..{h - 1}")
     try:
         geometry.validate_homography(H, geometry.Region(), (h, w))
     except GeometryError as exc:
-        raise ConfigError(f"the calibration does not show the observation region: {exc}",
-                          key="--point" if args.point else "--corner") from None
-    return w, h
+        raise ConfigError(f"the calibration does not show the observation region: {exc}", key=key) from None
 
 
 def run(args: argparse.Namespace) -> int:
@@ -224,6 +221,7 @@ def run(args: argparse.Namespace) -> int:
     if args.point:
         rows = np.array([_numbers(p, "--point", "U,V,X,Y: four finite numbers", 4) for p in args.point])
         H = from_points(rows[:, :2], rows[:, 2:])
+        pixels, key = [tuple(r) for r in rows[:, :2]], "--point"
     else:
         missing = [n for n in ("height", "pitch", "corner", "wall") if getattr(args, n) is None]
         if missing:
@@ -234,11 +232,14 @@ def run(args: argparse.Namespace) -> int:
             K = d.camera.K
         else:
             raise ConfigError("no intrinsics: give --K or camera.K in the drive", file=d.path, key="camera.K")
-        H = from_mounting(K, args.height, args.pitch, _pair(args.corner, "corner"), _pair(args.wall, "wall"),
-                          args.yaw, args.roll)
+        pixels, key = [_pair(args.corner, "corner"), _pair(args.wall, "wall")], "--corner"
+        H = from_mounting(K, args.height, args.pitch, *pixels, args.yaw, args.roll)
     if not np.all(np.isfinite(H)) or is_singular(H):
         raise GeometryError("the calibration gives no usable homography (not finite or singular)")
-    size = _check_in_view(args, d, H)
+    from vehicle_nlos import geometry, overlay
+
+    frame = overlay.first_frame(d)
+    _check_in_view(pixels, key, frame.shape, d.video.name, H)
     if not os.access(d.path, os.W_OK):
         raise ConfigError("cannot write the drive file", file=d.path)
     if args.params:
@@ -249,15 +250,13 @@ def run(args: argparse.Namespace) -> int:
             raise ConfigError("OpenCV cannot write this image type", file=args.overlay, key="--overlay",
                               expected="a name ending in .png, .jpg, .bmp, .tif, ...")
         _check_output(args.overlay, "--overlay")
-        from vehicle_nlos import geometry, overlay
-
-        ok, buf = cv2.imencode(args.overlay.suffix, overlay.draw(overlay.first_frame(d), H, geometry.Region()))
+        ok, buf = cv2.imencode(args.overlay.suffix, overlay.draw(frame, H, geometry.Region()))
         if not ok:
             raise ConfigError("OpenCV could not encode the overlay", file=args.overlay, key="--overlay")
         overlay_image = buf.tobytes()
     # every output is known good: write them, the drive last (a failure leaves it as it was)
     if args.params:
-        _write(args.params, param_file_text(H, size).encode(), "--params")
+        _write(args.params, param_file_text(H, (frame.shape[1], frame.shape[0])).encode(), "--params")
     if overlay_image is not None:
         _write(args.overlay, overlay_image, "--overlay")
     try:

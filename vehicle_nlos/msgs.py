@@ -49,6 +49,14 @@ class Fault(enum.IntFlag):
     RATE_LOW = 1 << 7  # an input topic is below its nominal rate
 
 
+def flag_names(flags: enum.Flag) -> list[str]:
+    """The names of the bits set in ``flags`` (a `Fault` mask as NLOS_STATUS's FAULT_* signals name them)."""
+    return [bit.name for bit in type(flags) if bit.value and bit in flags]
+
+
+TARGET_LEVELS = (AlertLevel.MOTION, AlertLevel.APPROACHING)  # the levels with a target (a bearing to report)
+
+
 @dataclass(slots=True, kw_only=True)
 class Message:
     """Fields every message has."""

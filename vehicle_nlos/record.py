@@ -47,7 +47,7 @@ def to_jsonable(value: Any) -> Any:
             item = getattr(value, f.name)
             out[f.name] = to_jsonable(item)
             if isinstance(item, enum.Flag):
-                out[f.name.removesuffix("s") + "_names"] = flag_names(item)
+                out[f.name.removesuffix("s") + "_names"] = msgs.flag_names(item)
             elif isinstance(item, enum.Enum):
                 out[f.name + "_name"] = item.name
         return out
@@ -90,11 +90,6 @@ def json_schema(example: Any) -> dict[str, Any]:
     if isinstance(example, str):
         return {"type": "string"}
     return {"type": ["number", "null"]}
-
-
-def flag_names(flags: enum.Flag) -> list[str]:
-    """The names of the bits set in ``flags``."""
-    return [bit.name for bit in type(flags) if bit.value and bit in flags]
 
 
 def _nanos(stamp: float) -> int:
@@ -230,7 +225,7 @@ class Recording:
             self._do(lambda: self._log_patch(topic, msg))
         self.json(topic + "/quality", msg.stamp, {"stamp": msg.stamp, "seq": msg.seq, "valid": msg.valid,
                                                  "n_pixels": msg.n_pixels, "quality": to_jsonable(msg.quality),
-                                                 "faults": int(msg.faults), "fault_names": flag_names(msg.faults)})
+                                                 "faults": int(msg.faults), "fault_names": msgs.flag_names(msg.faults)})
 
     def json(self, topic: str, stamp: float, data: Any) -> None:
         """Any data as a JSON message (serialised at once); the channel's schema is the first message's fields."""

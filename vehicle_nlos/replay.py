@@ -86,9 +86,9 @@ class ReplayResult:
         lines = [f"replayed {self.frames} frames ({self.drive_s:.1f} s of drive) in {self.wall_s:.2f} s: "
                  f"{self.fps:.0f} frames/s, {self.realtime_multiple:.1f}x real time",
                  f"unavailable {self.fraction_unavailable:.0%} of frames; alerts:"]
-        targets = (msgs.AlertLevel.MOTION, msgs.AlertLevel.APPROACHING)  # bearing 0 is a bearing, not "none"
-        lines += [f"  t={a.t:7.2f} s  {a.level.name:<11} " + (f"bearing {a.bearing_deg:5.1f} deg  " if a.level in targets
-                  else " " * 19) + f"confidence {a.confidence:.0%}" for a in self.alerts]
+        lines += [f"  t={a.t:7.2f} s  {a.level.name:<11} "  # a bearing only with a target: 0 is a bearing
+                  + (f"bearing {a.bearing_deg:5.1f} deg  " if a.level in msgs.TARGET_LEVELS else " " * 19)
+                  + f"confidence {a.confidence:.0%}" for a in self.alerts]
         return "\n".join(lines)
 
 
@@ -158,8 +158,8 @@ def replay(drive_path: str | Path, *, can_log: str | Path | None = None, out: st
     if can_log and Path(can_log).suffix != ".log":
         raise ConfigError("the CAN log must be a candump -L file", file=can_log, key="--can-log",
                           expected="a path ending in .log")
-    known = frame_count(d) if start else None
-    if known is not None and d.fps and start >= known / d.fps:  # before anything is opened or written
+    known = frame_count(d) if start or progress else None  # opens the video: once
+    if start and known is not None and d.fps and start >= known / d.fps:  # before anything is opened or written
         raise ConfigError(f"no frame to replay from {start} s on", file=d.path, key="start",
                           expected=f"a start within the drive ({known} frames)")
     out_dir = Path(out) if out else None
@@ -191,12 +191,10 @@ def replay(drive_path: str | Path, *, can_log: str | Path | None = None, out: st
         try:
             recording = Recording(out_dir / "recording.mcap", background=True,  # encodes on the second core
                                   camera_k=d.camera.K)
-        except BaseException as exc:
+        except (OSError, RuntimeError) as exc:  # foxglove's own errors are RuntimeErrors
             executor.stop()
-            if isinstance(exc, (OSError, RuntimeError)):  # foxglove's own errors are RuntimeErrors
-                raise ConfigError(f"cannot write the recording: {exc}", file=out_dir / "recording.mcap",
-                                  key="out", expected="a folder that can be written") from None
-            raise
+            raise ConfigError(f"cannot write the recording: {exc}", file=out_dir / "recording.mcap",
+                              key="out", expected="a folder that can be written") from None
         for name, topic in topics.TOPICS.items():
             if topic.logged:
                 executor.subscribe("/" + name, lambda m, t="/" + name: recording.message(t, m))
@@ -208,7 +206,7 @@ def replay(drive_path: str | Path, *, can_log: str | Path | None = None, out: st
         from vehicle_nlos.progress import ProgressBar
 
         bar = ProgressBar(f"replay {d.path.parent.name}")
-    total = _frames_in_span(frame_count(d), d.fps, start, duration) if bar else None
+    total = _frames_in_span(known, d.fps, start, duration) if bar else None
     drawn = 0
     wall0 = time.perf_counter()
     try:
@@ -238,7 +236,7 @@ def replay(drive_path: str | Path, *, can_log: str | Path | None = None, out: st
     if not frames.n and not result.interrupted:
         raise ConfigError(f"no frame to replay from {start} s on" if start else "the drive has no frames",
                           file=d.path, key="start" if start else "video",
-                          expected=f"a start within the drive ({frame_count(d) or 'its'} frames)"
+                          expected=f"a start within the drive ({known or 'its'} frames)"
                           if start else "a video with frames")
     result.drive_s = result.frames / d.fps if d.fps else frames.last_stamp - (frames.first_stamp or 0.0)
     result.report = executor.report()
@@ -253,16 +251,15 @@ def write_alerts_csv(result: ReplayResult, path: Path) -> None:
     The target's bearing and rate are empty cells unless the level is MOTION or APPROACHING: bearing 0
     is a real bearing (just behind the wall edge), not "no target". ``faults`` is the bitmask of
     NLOS_STATUS, ``fault_names`` the same by name."""
-    targets = (msgs.AlertLevel.MOTION, msgs.AlertLevel.APPROACHING)
     with path.open("w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["t", "seq", "level", "bearing_deg", "bearing_rate_dps", "confidence", "snr", "faults",
                     "fault_names"])
         for d in result.detections:
-            seen = d.level in targets
+            seen = d.level in msgs.TARGET_LEVELS
             w.writerow([f"{d.stamp:.6f}", d.seq, d.level.name, f"{d.bearing_deg:.2f}" if seen else "",
                         f"{d.bearing_rate_dps:.2f}" if seen else "", f"{d.confidence:.3f}", f"{d.snr:.2f}",
-                        int(d.faults), "|".join(b.name for b in msgs.Fault if b and d.faults & b)])
+                        int(d.faults), "|".join(msgs.flag_names(msgs.Fault(int(d.faults))))])
 
 
 def write_outputs(result: ReplayResult, out_dir: Path, first: tuple[msgs.Image, msgs.GroundPatch] | None,

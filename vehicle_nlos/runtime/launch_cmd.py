@@ -60,7 +60,8 @@ def run(args: argparse.Namespace) -> int:
     build(specs, executor)
     mode = "deterministic" if args.deterministic else "threaded; Ctrl-C to stop"
     log.info("running %d nodes (%s): %s", len(specs), mode, ", ".join(s.fqn for s in specs))
-    if isinstance(executor, ThreadedExecutor) and threading.current_thread() is threading.main_thread():
+    main_thread = threading.current_thread() is threading.main_thread()
+    if main_thread and isinstance(executor, ThreadedExecutor):
         # what SIGINT does outside run()'s own handling: Ctrl-C as usual before it stops; once it is
         # stopping, a late Ctrl-C of the same burst (run() restores this handler) must not kill the exit
         def late_ctrl_c(signum: int, frame: object) -> None:
@@ -69,7 +70,7 @@ def run(args: argparse.Namespace) -> int:
 
         signal.signal(signal.SIGINT, late_ctrl_c)
     executor.run()
-    if threading.current_thread() is threading.main_thread():
+    if main_thread:
         signal.signal(signal.SIGINT, signal.SIG_IGN)  # to the exit: the interpreter's own would be SIG_DFL there
     if args.stats is not None:
         print(executor.report())
