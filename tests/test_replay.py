@@ -243,6 +243,38 @@ def test_a_failed_replay_into_a_used_folder_leaves_no_mix_of_two_runs(tmp_path: 
     assert (out / "alerts.csv").read_bytes() != before["alerts.csv"]  # this run's, all UNAVAILABLE
 
 
+def test_a_failure_inside_the_run_keeps_the_earlier_runs_recording_and_can_log(tmp_path: Path, monkeypatch) -> None:
+    """A node that fails halfway (here the detector, made to raise at its 20th frame): the recording and
+    CAN log of the earlier run into the same --out stay as they were (they were written over as the run
+    went, and lost); this run's, up to the failure, are beside them under partial names, which the error
+    names. A run that ends renames its own onto the outputs' names and leaves no partial file."""
+    from vehicle_nlos import detect
+
+    out = tmp_path / "out"
+    replay(DRIVE, can_log=out / "can.log", out=out, duration=1.0)
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    assert {"can.log", "recording.mcap"} <= set(before) and not any(".partial" in name for name in before)
+    real, calls = detect.Detector.update, []
+
+    def failing(self, profile):
+        calls.append(profile.seq)
+        if len(calls) == 20:
+            raise RuntimeError("injected failure")
+        return real(self, profile)
+
+    monkeypatch.setattr(detect.Detector, "update", failing)
+    with pytest.raises(RuntimeError, match="injected failure") as failed:
+        replay(DRIVE, can_log=out / "can.log", out=out, duration=2.0)
+    assert {p.name: p.read_bytes() for p in out.iterdir() if ".partial" not in p.name} == before
+    partial = out / "can.partial.log"
+    assert partial.stat().st_size > 0 and (out / "recording.partial.mcap").exists()
+    assert str(partial) in " ".join(failed.value.__notes__)
+    monkeypatch.undo()
+    replay(DRIVE, can_log=out / "can.log", out=out, duration=2.0)
+    assert not any(".partial" in p.name for p in out.iterdir())
+    assert (out / "can.log").read_bytes() != before["can.log"]  # this run's: 2 s, not 1
+
+
 def test_ctrl_c_keeps_what_was_replayed(tmp_path: Path) -> None:
     """Ctrl-C during a replay (to the whole process group, as a terminal sends it): the outputs hold the
     frames replayed until then, the summary says so, exit status 130 (it exited silently, alerts.csv,

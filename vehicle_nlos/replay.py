@@ -7,6 +7,9 @@ byte-identical CAN logs on every run, as fast as the CPU allows unless
 ``--realtime``. With ``--out DIR`` it writes what a person looks at:
 ``recording.mcap`` (Foxglove), ``spacetime.png``, ``overlay.png``,
 ``alerts.csv`` and ``profiles.npz`` (input of ``vehicle-nlos spacetime``).
+The recording and the CAN log, written as the run goes, carry partial names
+(``can.partial.log``) until it ends: a run that fails inside leaves an earlier
+run's outputs whole.
 """
 
 from __future__ import annotations
@@ -172,7 +175,15 @@ def replay(drive_path: str | Path, *, can_log: str | Path | None = None, out: st
         except OSError as exc:
             raise ConfigError(f"cannot make the output folder: {exc.strerror or exc}", file=out_dir, key="out",
                               expected="a folder that can be written") from None
-    args = {"drive": str(d.path), "can_log": str(Path(can_log).resolve()) if can_log else ""}
+    staged: dict[Path, Path] = {}  # output -> the file the run writes it to, renamed when the run has ended
+    for final in ([Path(can_log).resolve()] if can_log else []) + ([out_dir / "recording.mcap"] if out_dir else []):
+        if final.is_dir():
+            log = final.suffix == ".log"
+            raise ConfigError(f"cannot write the {'CAN log' if log else 'recording'}: it is a folder", file=final,
+                              key="--can-log" if log else "out", expected="a file path")
+        staged[final] = partial_path(final)
+    can_part = next((part for final, part in staged.items() if final.suffix == ".log"), None)
+    args = {"drive": str(d.path), "can_log": str(can_part) if can_part else ""}
     overrides = [f"camera_ingest.start_s:={start}"] if start else []
     if duration is not None:
         overrides.append(f"camera_ingest.duration_s:={duration}")
@@ -183,16 +194,21 @@ def replay(drive_path: str | Path, *, can_log: str | Path | None = None, out: st
     result = ReplayResult(drive=d)
     executor.subscribe("/nlos/detection", result.detections.append)
     executor.subscribe("/nlos/profile", result.profiles.append)
-    executor.start()  # the nodes' set-up (the drive's frames opened) before anything is written into --out
+    try:
+        executor.start()  # the nodes' set-up (the drive's frames opened) before anything is written into --out
+    except BaseException:
+        _discard(staged)
+        raise
     recording = None
     if out_dir:
         from vehicle_nlos.record import Recording
 
         try:
-            recording = Recording(out_dir / "recording.mcap", background=True,  # encodes on the second core
+            recording = Recording(staged[out_dir / "recording.mcap"], background=True,  # on the second core
                                   camera_k=d.camera.K)
         except (OSError, RuntimeError) as exc:  # foxglove's own errors are RuntimeErrors
             executor.stop()
+            _discard(staged)
             raise ConfigError(f"cannot write the recording: {exc}", file=out_dir / "recording.mcap",
                               key="out", expected="a folder that can be written") from None
         for name, topic in topics.TOPICS.items():
@@ -209,6 +225,7 @@ def replay(drive_path: str | Path, *, can_log: str | Path | None = None, out: st
     total = _frames_in_span(known, d.fps, start, duration) if bar else None
     drawn = 0
     wall0 = time.perf_counter()
+    ended = False  # the drive's end or Ctrl-C, not a failure inside the run
     try:
         while executor.step():
             if realtime and frames.first_stamp is not None:
@@ -218,17 +235,25 @@ def replay(drive_path: str | Path, *, can_log: str | Path | None = None, out: st
             if bar and frames.n % 10 == 0 and frames.n != drawn:  # each 10th frame once (a frame is many steps)
                 drawn = frames.n
                 bar(frames.n, total)
+        ended = True
     except KeyboardInterrupt:  # Ctrl-C: stop here, and keep what was replayed (outputs, summary)
-        result.interrupted = True
+        result.interrupted = ended = True
+    except BaseException as exc:
+        if staged:
+            exc.add_note(f"the outputs of an earlier run are kept; this run's, until it failed: "
+                         f"{', '.join(str(part) for part in staged.values() if part.exists())}")
+        raise
     finally:
         executor.stop()
         result.wall_s = time.perf_counter() - wall0
         if recording:
             try:
                 recording.close()
-                result.written.append(recording.path)
             except (OSError, RuntimeError) as exc:  # a full disk: the rest is still written and reported
-                result.problems.append(f"{recording.path}: {exc.__cause__ or exc}")
+                result.problems.append(f"{out_dir / 'recording.mcap'}: {exc.__cause__ or exc}")
+                staged[out_dir / "recording.mcap"].unlink(missing_ok=True)
+        if ended:
+            _publish_staged(staged, result)
         if bar:
             bar(frames.n, frames.n)
             bar.close()
@@ -243,6 +268,32 @@ def replay(drive_path: str | Path, *, can_log: str | Path | None = None, out: st
     if out_dir:
         write_outputs(result, out_dir, frames.first, truth)
     return result
+
+
+def partial_path(path: Path) -> Path:
+    """Where a replay writes ``path`` while it runs (``can.log`` -> ``can.partial.log``): an output of an
+    earlier run stays whole until this run has ended, and is kept if this one fails inside."""
+    return path.with_name(f"{path.stem}.partial{path.suffix}")
+
+
+def _discard(staged: dict[Path, Path]) -> None:
+    """Remove what a run that never started wrote under the partial names."""
+    for part in staged.values():
+        part.unlink(missing_ok=True)
+
+
+def _publish_staged(staged: dict[Path, Path], result: ReplayResult) -> None:
+    """Move each output the run wrote under its partial name onto its own name."""
+    for final, part in staged.items():
+        if not part.exists():  # the recording that could not be closed; a CAN log never opened
+            continue
+        try:
+            part.replace(final)
+        except OSError as exc:
+            result.problems.append(f"{final}: {exc.strerror or exc} (this run's is {part})")
+            continue
+        if final.suffix != ".log":  # the CAN log is named by --can-log, not listed with --out's files
+            result.written.append(final)
 
 
 def write_alerts_csv(result: ReplayResult, path: Path) -> None:
