@@ -26,8 +26,9 @@ def test_recording_holds_decimated_jpegs_patch_pngs_and_json(tmp_path: Path) -> 
     for k in range(4):
         t = 0.5 + k / 30
         rec.message("/camera/image_raw", msgs.Image(stamp=t, seq=k, image=frame, encoding="mono8"))
-        rec.message("/ground/patch", msgs.GroundPatch(stamp=t, seq=k, values=np.arange(12, dtype=np.float32).reshape(3, 4),
-                                                       mask=np.ones((3, 4), bool), H=np.eye(3)))
+        values = np.arange(12, dtype=np.float32).reshape(3, 4)
+        rec.message("/ground/patch", msgs.GroundPatch(stamp=t, seq=k, values=values, mask=np.ones((3, 4), bool),
+                                                       H=np.eye(3)))
         rec.message("/nlos/detection", msgs.Detection(stamp=t, seq=k, level=msgs.AlertLevel.MOTION,
                                                        faults=msgs.Fault.STAB_LOST, noise=float("nan")))
     rec.close()
@@ -47,8 +48,8 @@ def test_recording_holds_decimated_jpegs_patch_pngs_and_json(tmp_path: Path) -> 
         schemas = {c.topic: json.loads(sc.data) for sc, c, _ in make_reader(f).iter_messages()
                    if sc.encoding == "jsonschema"}
     props = schemas["/nlos/detection"]["properties"]  # field names for Foxglove's message paths
-    assert props["level"] == {"type": "number"} and props["level_name"] == {"type": "string"}
-    assert props["fault_names"] == {"type": "array", "items": {"type": "string"}}
+    assert props["level"]["type"] == "number" and props["level_name"]["type"] == "string"
+    assert {k: props["fault_names"][k] for k in ("type", "items")} == {"type": "array", "items": {"type": "string"}}
     quality = [json.loads(r[3]) for r in rows if r[0] == "/ground/patch/quality"]
     assert [q["seq"] for q in quality] == [0, 1, 2, 3] and quality[0]["quality"]["state_name"] == "INIT"
 
@@ -121,7 +122,8 @@ def test_a_background_recording_is_the_same_file_and_snapshots_what_it_was_given
     assert (tmp_path / "behind.mcap").read_bytes() == (tmp_path / "here.mcap").read_bytes()
     assert not any(t.name.startswith("recording") for t in threading.enumerate())
     profiles = [json.loads(r[3]) for r in read(tmp_path / "behind.mcap") if r[0] == "/nlos/profile"]
-    assert profiles[0]["x"] == [float(v) for v in (frames[0][0, :4].astype(np.float32) - 100.0) / 7.0]
+    published = (frames[0][0, :4].astype(np.float32) - 100.0) / 7.0
+    assert profiles[0]["x"] == [float(f"{v:.4g}") for v in published]  # rounded as JSON_FIELDS["x"] says
 
 
 def test_a_failure_in_the_writer_thread_is_raised_by_close(tmp_path: Path) -> None:
@@ -131,3 +133,63 @@ def test_a_failure_in_the_writer_thread_is_raised_by_close(tmp_path: Path) -> No
     rec.message("/ground/patch", bad)
     with pytest.raises(RuntimeError, match="writer failed"):
         rec.close()
+
+
+def _schemas(path: Path) -> dict[str, dict]:
+    with path.open("rb") as f:
+        return {c.topic: json.loads(sc.data) for sc, c, _ in make_reader(f).iter_messages()
+                if sc.encoding == "jsonschema"}
+
+
+def test_list_fields_are_typed_even_when_the_first_message_has_them_empty(tmp_path: Path) -> None:
+    """A patch without faults came first: its ``fault_names`` [] gave an untyped ``items: {}``, and an
+    all-NaN or empty array nothing either."""
+    path = tmp_path / "types.mcap"
+    rec = Recording(path)
+    rec.message("/ground/patch", msgs.GroundPatch(stamp=0.0, seq=0, values=np.ones((3, 4), np.float32),
+                                                   mask=np.ones((3, 4), bool), H=np.eye(3)))
+    rec.message("/nlos/profile", msgs.BearingProfile(stamp=0.0, seq=0, bearings_deg=np.array([]),
+                                                     x=np.full(2, np.nan), std=np.full(2, np.nan)))
+    rec.close()
+    schemas = _schemas(path)
+    quality = schemas["/ground/patch/quality"]["properties"]
+    assert quality["fault_names"]["type"] == "array" and quality["fault_names"]["items"] == {"type": "string"}
+    profile = schemas["/nlos/profile"]["properties"]
+    for name in ("bearings_deg", "x", "std"):
+        assert profile[name]["items"] == {"type": ["number", "null"]}, name
+    assert profile["quality"]["properties"]["corner_px"]["items"] == {"type": ["number", "null"]}
+    assert profile["noise"]["type"] == ["number", "null"] and profile["n_pixels"]["type"] == "number"
+
+
+def test_schema_properties_say_their_units(tmp_path: Path) -> None:
+    path = tmp_path / "units.mcap"
+    rec = Recording(path)
+    rec.message("/nlos/detection", msgs.Detection(stamp=0.0, seq=0))
+    rec.close()
+    props = _schemas(path)["/nlos/detection"]["properties"]
+    assert "(s;" in props["stamp"]["description"] and "(deg" in props["bearing_deg"]["description"]
+    assert "(deg/s)" in props["bearing_rate_dps"]["description"] and "0..1" in props["confidence"]["description"]
+    assert "(px)" in props["n_pixels"]["description"]
+
+
+def test_json_floats_are_rounded_per_field_and_print_short(tmp_path: Path) -> None:
+    """0.1 + 0.2 was written as 0.30000000000000004, float32 arrays with 17 digits."""
+    det = msgs.Detection(stamp=0.1 + 0.2, seq=1, bearing_deg=12.345678, confidence=0.1 + 0.2, noise=1 / 3,
+                         snr=-1e-9, amplitude=123456.789)
+    data = to_jsonable(det)
+    assert data["stamp"] == 0.3 and data["confidence"] == 0.3 and data["bearing_deg"] == 12.346
+    assert data["noise"] == 0.3333 and data["amplitude"] == 123500.0
+    assert json.dumps(data["snr"]) == "-1e-09"  # significant digits: a small value is not lost
+    prof = msgs.BearingProfile(stamp=1 / 30, seq=0, bearings_deg=np.arange(1, 90, 2) * (np.pi / 180) * (180 / np.pi),
+                               x=np.array([0.2670911839938492, -1e-5, np.nan], np.float32), std=np.ones(3))
+    data = to_jsonable(prof)
+    assert data["stamp"] == 0.033333 and data["bearings_deg"] == [float(b) for b in range(1, 90, 2)]
+    assert data["x"] == [0.2671, -1e-05, None]
+    assert json.dumps(to_jsonable(np.array([-1e-4]), "bearing_deg")) == "[0.0]"  # no -0.0
+    rec = Recording(tmp_path / "short.mcap")
+    rec.message("/nlos/profile", prof)
+    rec.message("/nlos/detection", det)
+    rec.close()
+    text = b" ".join(r[3] for r in read(tmp_path / "short.mcap")).decode()
+    longest = max(len(t.strip("[],")) for t in text.split() if t.strip("[],")[:1].isdigit())
+    assert longest <= 8, text

@@ -3,7 +3,9 @@
 Channels: camera frames and the rectified ground patch (both decimated; JPEG,
 and PNG contrast-stretched per frame) as ``foxglove.CompressedImage``; every
 other logged topic as a JSON channel (numbers and arrays, for plots; an
-enum field as its number with its name beside it, fault bits with their names). Log
+enum field as its number with its name beside it, fault bits with their names;
+floats rounded per field to the digits that mean something, `JSON_FIELDS`,
+which also gives the schemas their descriptions and units). Log
 times are the messages' stamps (drive time in replay), so the recording lines
 up with the drive and with the CAN log. The recording uses its own
 `foxglove.Context`: nothing is sent anywhere but the file.
@@ -21,6 +23,7 @@ from __future__ import annotations
 import dataclasses
 import enum
 import json
+import math
 import queue
 import threading
 from collections.abc import Callable
@@ -36,8 +39,87 @@ from foxglove.messages import CameraCalibration, CompressedImage, Timestamp
 from vehicle_nlos import msgs
 
 
-def to_jsonable(value: Any) -> Any:
-    """A message (dataclass) as plain JSON data: arrays to lists, NaN to null, and an enum field
+@dataclasses.dataclass(frozen=True, slots=True)
+class JsonField:
+    """How a field is written into the recording's JSON: how far its floats are rounded, and what its
+    schema says it is. Floats are rounded because what the nodes compute (``k * 2.0 + 1.0``, float32
+    arrays widened) prints as 0.30000000000000004 or 0.2670911839938492: digits no plot needs, in
+    every message of a channel. Rounding here leaves the CAN frames and alerts.csv as they are."""
+
+    description: str = ""
+    digits: int = 6  # significant digits of a float, for a quantity whose scale varies (a noise, an image value)
+    decimals: int | None = None  # else a fixed resolution of 10**-decimals, for a quantity with a known scale
+
+
+_ANY = JsonField()
+# by field name (the same name means the same quantity in every message); others: 6 significant digits
+JSON_FIELDS: dict[str, JsonField] = {
+    "stamp": JsonField("time of the source camera frame (s; drive time in replay, CLOCK_MONOTONIC live)",
+                       decimals=6),  # 1 us, the candump -L log's resolution
+    "seq": JsonField("source camera frame number"),
+    "valid": JsonField("false: not usable (faults say why)"),
+    "level": JsonField("alert level (0 CLEAR, 1 MOTION, 2 APPROACHING, 3 UNAVAILABLE)"),
+    "level_name": JsonField("alert level by name"),
+    "faults": JsonField("fault bits, as NLOS_STATUS's FAULT_* signals"),
+    "fault_names": JsonField("names of the fault bits set"),
+    "bearing_deg": JsonField("bearing of the strongest hidden target (deg, 0 at the wall edge .. 90)", decimals=3),
+    "bearing_rate_dps": JsonField("rate of change of the bearing (deg/s)", decimals=3),
+    "confidence": JsonField("confidence in the level (0..1)", decimals=4),
+    "amplitude": JsonField("the target's penumbra step (grey levels)", digits=4),
+    "amplitude_trend_per_s": JsonField("d(ln amplitude)/dt (1/s; > 0 while the target gets closer)", digits=4),
+    "snr": JsonField("the target's signal-to-noise ratio", digits=4),
+    "noise": JsonField("per-pixel noise standard deviation (grey levels)", digits=4),
+    "n_pixels": JsonField("image pixels in the observation region (px)"),
+    "stab_state": JsonField("stabiliser state (0 INIT, 1 TRACKING, 2 STATIC, 3 LOST)"),
+    "stab_state_name": JsonField("stabiliser state by name"),
+    "frames_sent": JsonField("CAN frames that went out"),
+    "send_errors": JsonField("CAN frames that could not be sent"),
+    "frame_rate": JsonField("camera frames processed per second over the last second (Hz)", decimals=3),
+    "bearings_deg": JsonField("bearing bin centres (deg, 0..90)", decimals=4),
+    "x": JsonField("MAP estimate of the hidden 1-D image per bearing bin (grey levels per radian)", digits=4),
+    "std": JsonField("standard deviation of x under the noise (grey levels per radian)", digits=4),
+    "posterior_std": JsonField("posterior standard deviation of x (grey levels per radian)", digits=4),
+    "visible": JsonField("MAP estimate of the visible scene's constant term (grey levels)", digits=5),
+    "quality": JsonField("how well the frame's image-to-ground homography is known"),
+    "state": JsonField("stabiliser state (0 INIT, 1 TRACKING, 2 STATIC, 3 LOST)"),
+    "state_name": JsonField("stabiliser state by name"),
+    "features": JsonField("features tracked"),
+    "inliers": JsonField("features consistent with the homography"),
+    "inlier_ratio": JsonField("inliers / features (0..1)", decimals=4),
+    "reproj_px": JsonField("reprojection error of the inliers (px)", digits=3),
+    "reproj_cm": JsonField("reprojection error of the inliers on the ground (cm)", digits=3),
+    "corner_px": JsonField("the wall corner in the image (px; u, v)", decimals=2),
+    "frame": JsonField("corner frame epoch: changes when the stabiliser moves the frame"),
+}
+
+
+def _round(x: float, rule: JsonField) -> float:
+    """``x`` to ``rule``'s digits (Python's correctly rounded `round`: the result prints as its digits;
+    -0.0, which a small negative value rounds to, as 0.0)."""
+    if x == 0.0 or not math.isfinite(x):
+        return x + 0.0
+    mag = math.floor(math.log10(abs(x)))
+    places = rule.digits - 1 - mag if rule.decimals is None else min(rule.decimals, 14 - mag)
+    return round(x, places) + 0.0
+
+
+def _round_array(a: np.ndarray, rule: JsonField) -> np.ndarray:
+    """`_round` over a float array at once (float64): ``k / 10**e`` of the rounded integer ``k`` is the
+    double nearest that decimal, which prints as it. Non-finite values stay as they are; -0.0 is 0.0."""
+    a = a.astype(np.float64)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        mag = np.floor(np.log10(np.abs(a)))
+    mag = np.where(np.isfinite(mag), mag, 0.0)
+    places = rule.digits - 1 - mag if rule.decimals is None else np.minimum(rule.decimals, 14 - mag)
+    places = np.clip(places, -300, 300)
+    p = 10.0 ** np.abs(places)
+    with np.errstate(over="ignore", invalid="ignore"):
+        return np.where(places >= 0, np.round(a * p) / p, np.round(a / p) * p) + 0.0
+
+
+def to_jsonable(value: Any, name: str = "") -> Any:
+    """A message (dataclass) or a dict of fields as plain JSON data: arrays to lists, NaN to null,
+    floats rounded as `JSON_FIELDS` says for the field ``name`` they are in, and an enum field
     ``f`` as its number (a Plot panel plots numbers only) with ``f_name`` beside it, a flag field
     as its bits with their names beside it (``faults`` -> ``fault_names``, as NLOS_STATUS's FAULT_*
     signals say them)."""
@@ -45,29 +127,32 @@ def to_jsonable(value: Any) -> Any:
         out = {}
         for f in dataclasses.fields(value):
             item = getattr(value, f.name)
-            out[f.name] = to_jsonable(item)
+            out[f.name] = to_jsonable(item, f.name)
             if isinstance(item, enum.Flag):
                 out[f.name.removesuffix("s") + "_names"] = msgs.flag_names(item)
             elif isinstance(item, enum.Enum):
                 out[f.name + "_name"] = item.name
         return out
+    if isinstance(value, dict):
+        return {k: to_jsonable(v, k) for k, v in value.items()}
     if isinstance(value, enum.Enum):
         return int(value.value)
     if isinstance(value, np.ndarray):  # whole-array conversion: profiles and grids have thousands of numbers
         if value.dtype.kind in "biu":
             return value.tolist()
         if value.dtype.kind == "f":
-            finite = np.isfinite(value)
+            rounded = _round_array(value, JSON_FIELDS.get(name, _ANY))
+            finite = np.isfinite(rounded)
             if finite.all():
-                return value.tolist()
-            out = value.astype(object)
+                return rounded.tolist()
+            out = rounded.astype(object)
             out[~finite] = None
             return out.tolist()
-        return to_jsonable(value.tolist())
+        return to_jsonable(value.tolist(), name)
     if isinstance(value, (list, tuple)):
-        return [to_jsonable(v) for v in value]
+        return [to_jsonable(v, name) for v in value]
     if isinstance(value, (float, np.floating)):
-        return float(value) if np.isfinite(value) else None
+        return _round(float(value), JSON_FIELDS.get(name, _ANY)) if np.isfinite(value) else None
     if isinstance(value, np.integer):
         return int(value)
     if isinstance(value, np.bool_):
@@ -75,21 +160,41 @@ def to_jsonable(value: Any) -> Any:
     return value
 
 
-def json_schema(example: Any) -> dict[str, Any]:
-    """A JSON schema of the fields of ``example`` (a channel's first message), so that Foxglove
-    offers the fields by name in its message-path boxes (an empty object schema offers nothing).
-    A field that is null in the example may be a number later (NaN is written as null)."""
-    if isinstance(example, dict):
-        return {"type": "object", "properties": {k: json_schema(v) for k, v in example.items()}}
-    if isinstance(example, list):
-        return {"type": "array", "items": json_schema(example[0]) if example else {}}
-    if isinstance(example, bool):
-        return {"type": "boolean"}
-    if isinstance(example, (int, float)):
-        return {"type": "number"}
-    if isinstance(example, str):
+_NUMBER_OR_NULL = {"type": ["number", "null"]}  # a float: NaN is written as null
+
+
+def _items_schema(example: list[Any], name: str) -> dict[str, Any]:
+    """The schema of a list's items, typed even when the example list is empty or all null: the names of
+    a flag's bits (``*_names``) are strings, every other list of a message is numbers (arrays, pairs)."""
+    if name.endswith("_names"):
         return {"type": "string"}
-    return {"type": ["number", "null"]}
+    first = next((v for v in example if v is not None), None)
+    if first is None or isinstance(first, (int, float)) and not isinstance(first, bool):
+        return dict(_NUMBER_OR_NULL)
+    return json_schema(first)
+
+
+def json_schema(example: Any, name: str = "") -> dict[str, Any]:
+    """A JSON schema of the fields of ``example`` (a channel's first message, as `to_jsonable` made it),
+    so that Foxglove offers the fields by name in its message-path boxes (an empty object schema offers
+    nothing), each with its `JSON_FIELDS` description (units). A float field may be null later (NaN is
+    written as null), an int field may not; a list's items are typed even when the example's is empty."""
+    if isinstance(example, dict):
+        schema: dict[str, Any] = {"type": "object", "properties": {k: json_schema(v, k) for k, v in example.items()}}
+    elif isinstance(example, list):
+        schema = {"type": "array", "items": _items_schema(example, name)}
+    elif isinstance(example, bool):
+        schema = {"type": "boolean"}
+    elif isinstance(example, int):
+        schema = {"type": "number"}
+    elif isinstance(example, str):
+        schema = {"type": "string"}
+    else:
+        schema = dict(_NUMBER_OR_NULL)
+    description = JSON_FIELDS[name].description if name in JSON_FIELDS else ""
+    if description:
+        schema["description"] = description
+    return schema
 
 
 def _nanos(stamp: float) -> int:
@@ -224,11 +329,12 @@ class Recording:
                 msg = dataclasses.replace(msg, values=np.array(msg.values), mask=np.array(msg.mask))
             self._do(lambda: self._log_patch(topic, msg))
         self.json(topic + "/quality", msg.stamp, {"stamp": msg.stamp, "seq": msg.seq, "valid": msg.valid,
-                                                 "n_pixels": msg.n_pixels, "quality": to_jsonable(msg.quality),
+                                                 "n_pixels": msg.n_pixels, "quality": msg.quality,
                                                  "faults": int(msg.faults), "fault_names": msgs.flag_names(msg.faults)})
 
     def json(self, topic: str, stamp: float, data: Any) -> None:
-        """Any data as a JSON message (serialised at once); the channel's schema is the first message's fields."""
+        """Any data (a message, a dict of fields) as a JSON message, serialised at once by `to_jsonable`
+        (floats rounded per field); the channel's schema is the first message's fields (`json_schema`)."""
         payload = json.dumps(to_jsonable(data), allow_nan=False).encode()
         self._do(lambda: self._log_json(topic, stamp, payload))
 
