@@ -423,7 +423,7 @@ class DeterministicExecutor(Executor):
         if self._polling is not None and pub.node is self._polling:
             self._polled.append((entry, msg))  # stamps drive the clock once poll() returns
             return
-        self.monitor.record(entry.name, self._nominal(entry))
+        self.monitor.record(entry.name, self._nominal(entry), msg)
         self._queue.append((entry, msg))
 
     def _defer(self, node: Node, fn: Callable[[], None]) -> None:
@@ -434,7 +434,7 @@ class DeterministicExecutor(Executor):
         self.start()
         if not self._draining:
             self._advance(float(msg.stamp))
-        self.monitor.record(entry.name, self._nominal(entry))
+        self.monitor.record(entry.name, self._nominal(entry), msg)
         self._queue.append((entry, msg))
         self._drain()
 
@@ -645,7 +645,7 @@ class ThreadedExecutor(Executor):
     def _deliver(self, pub: Publisher, msg: Message) -> None:
         entry = self._entries[pub.resolved]
         if self.inline and getattr(self._local, "running", False) and not isinstance(pub.node, SourceNode):
-            self.monitor.record(entry.name, self._nominal(entry))
+            self.monitor.record(entry.name, self._nominal(entry), msg)
             self._local.outbox.append((entry, msg))  # delivered when the publishing callback has returned
         else:
             self._inject(entry, msg)
@@ -658,7 +658,7 @@ class ThreadedExecutor(Executor):
             slot.deferred.append(fn)  # the slot is claimed by this thread until its callback has ended
 
     def _inject(self, entry: _Entry, msg: Message) -> None:
-        self.monitor.record(entry.name, self._nominal(entry))
+        self.monitor.record(entry.name, self._nominal(entry), msg)
         for sub in entry.subs:
             slot = self._slot_of.get(sub.node)
             if slot is not None and sub.active:

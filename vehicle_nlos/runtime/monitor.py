@@ -9,6 +9,14 @@ old, and its *rate is ok* when it is alive and the rate measured over the last
 SubMaster ``alive`` / ``freq_ok``). Event-driven topics (rate 0) are alive
 once anything was published and are never "rate low".
 
+A *placeholder* (`is_placeholder`: a per-frame message that is invalid with
+NO_FRAMES, which a source publishes for a camera that is silent or gone and
+the nodes after it pass on) stands for a frame that never came: it is counted
+apart (``placeholders``, ``placeholder_hz``) and does not make a topic alive,
+so the table says "NOT ALIVE, placeholders 5.0 Hz" for a silent camera rather
+than a live one. The last ``CanStatus`` seen is kept for the table's CAN line
+(frames sent, send failures).
+
 Nodes query this through ``Node.topic_stats(topic)``; the executors expose the
 monitor as ``executor.monitor`` and print ``executor.report()``.
 """
@@ -20,6 +28,16 @@ from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 
+from vehicle_nlos.msgs import BearingProfile, CanStatus, Detection, Fault, GroundPatch, Image, Message, Residual
+
+# messages that each stand for one camera frame (can_status is the CAN node's own, on its timer)
+_PER_FRAME = (Image, GroundPatch, Residual, BearingProfile, Detection)
+
+
+def is_placeholder(msg: Message | None) -> bool:
+    """``msg`` stands for a camera frame that never came: a per-frame message, invalid with NO_FRAMES."""
+    return isinstance(msg, _PER_FRAME) and not msg.valid and Fault.NO_FRAMES in msg.faults
+
 
 @dataclass(frozen=True, slots=True)
 class TopicStats:
@@ -27,12 +45,14 @@ class TopicStats:
 
     topic: str
     nominal_hz: float  # 0 = event-driven
-    count: int  # messages published so far
-    rate_hz: float  # measured over the monitor window
-    age_s: float  # since the last message (inf if none)
+    count: int  # messages published so far (placeholders apart)
+    rate_hz: float  # measured over the monitor window (placeholders apart)
+    age_s: float  # since the last message that was not a placeholder (inf if none)
     alive: bool
     rate_ok: bool
     dropped: int  # messages dropped by keep-last queues of subscribers (threaded executor)
+    placeholders: int = 0  # placeholders published so far (`is_placeholder`: frames that never came)
+    placeholder_hz: float = 0.0  # their rate over the monitor window
 
 
 @dataclass(frozen=True, slots=True)
@@ -52,7 +72,7 @@ class NodeStats:
 
 
 class _Topic:
-    __slots__ = ("nominal", "times", "count", "last", "dropped")
+    __slots__ = ("nominal", "times", "count", "last", "dropped", "placeholder_times", "placeholders", "can")
 
     def __init__(self, nominal: float) -> None:
         self.nominal = nominal
@@ -60,6 +80,9 @@ class _Topic:
         self.count = 0
         self.last = float("-inf")
         self.dropped = 0
+        self.placeholder_times: deque[float] = deque()
+        self.placeholders = 0
+        self.can: tuple[int, int] | None = None  # the last CanStatus's (frames_sent, send_errors)
 
 
 class RateMonitor:
@@ -81,16 +104,23 @@ class RateMonitor:
         with self._lock:
             self._topics.setdefault(topic, _Topic(nominal_hz))
 
-    def record(self, topic: str, nominal_hz: float = 0.0) -> None:
-        """One message published on ``topic`` now."""
+    def record(self, topic: str, nominal_hz: float = 0.0, msg: Message | None = None) -> None:
+        """One message (``msg``, if given: a placeholder is counted apart) published on ``topic`` now."""
         now = self._clock()
+        placeholder = is_placeholder(msg)
         with self._lock:
             t = self._topics.get(topic)
             if t is None:
                 t = self._topics[topic] = _Topic(nominal_hz)
-            t.count += 1
-            t.last = now
-            t.times.append(now)
+            if placeholder:
+                t.placeholders += 1
+                t.placeholder_times.append(now)
+            else:
+                t.count += 1
+                t.last = now
+                t.times.append(now)
+            if isinstance(msg, CanStatus):
+                t.can = (msg.frames_sent, msg.send_errors)
             self._trim(t, now)
 
     def record_drop(self, topic: str, n: int = 1) -> None:
@@ -100,8 +130,9 @@ class RateMonitor:
 
     def _trim(self, t: _Topic, now: float) -> None:
         horizon = now - self._window(t)
-        while t.times and t.times[0] <= horizon:
-            t.times.popleft()
+        for times in (t.times, t.placeholder_times):
+            while times and times[0] <= horizon:
+                times.popleft()
 
     def _window(self, t: _Topic) -> float:
         return max(self.window_s, 10.0 / t.nominal) if t.nominal > 0 else self.window_s
@@ -112,20 +143,24 @@ class RateMonitor:
         with self._lock:
             t = self._topics.get(topic) or _Topic(0.0)
             self._trim(t, now)
-            n = len(t.times)
-            span = t.times[-1] - t.times[0] if n >= 2 else 0.0
-            rate = (n - 1) / span if span > 0 else 0.0
+            rate, placeholder_rate = _rate(t.times), _rate(t.placeholder_times)
             age = now - t.last if t.count else float("inf")
             if t.nominal > 0:
                 alive = age <= self.alive_periods / t.nominal
                 rate_ok = alive and self.low * t.nominal <= rate <= self.high * t.nominal
             else:
                 alive = rate_ok = t.count > 0
-            return TopicStats(topic, t.nominal, t.count, rate, age, alive, rate_ok, t.dropped)
+            return TopicStats(topic, t.nominal, t.count, rate, age, alive, rate_ok, t.dropped, t.placeholders,
+                              placeholder_rate)
 
     def topics(self) -> list[str]:
         with self._lock:
             return sorted(self._topics)
+
+    def can_counts(self) -> dict[str, tuple[int, int]]:
+        """Per topic that carried a ``CanStatus``: the last one's (frames sent, send failures)."""
+        with self._lock:
+            return {name: t.can for name, t in sorted(self._topics.items()) if t.can is not None}
 
     # -------------------------------------------------------------- nodes
 
@@ -152,7 +187,7 @@ class RateMonitor:
             return sorted(self._nodes)
 
     def report(self) -> str:
-        """A printable table of every topic and node."""
+        """A printable table of every topic (placeholders apart), the CAN node's counts and every node."""
         lines = [f"{'topic':<32} {'count':>7} {'rate':>7} {'nominal':>7} {'dropped':>7}  state"]
         for name in self.topics():
             s = self.stats(name)
@@ -160,10 +195,20 @@ class RateMonitor:
             state = "ok" if s.rate_ok else (f"alive, rate {'HIGH' if high else 'LOW'}" if s.alive else "NOT ALIVE")
             if s.nominal_hz == 0:
                 state = "event" if s.alive else "silent"
+            if s.placeholders:  # a silent camera's stand-ins: not counted above, said here
+                state += f", placeholders {s.placeholder_hz:.1f} Hz ({s.placeholders})"
             lines.append(f"{name:<32} {s.count:>7} {s.rate_hz:>7.1f} {s.nominal_hz:>7.1f} {s.dropped:>7}  {state}")
+        for name, (sent, failed) in self.can_counts().items():
+            lines.append(f"CAN ({name}): {sent} frames sent, {failed} send failures")
         lines.append(f"{'node':<32} {'calls':>7} {'mean ms':>8} {'max ms':>8} {'errors':>6} {'respawns':>8}")
         for name in self.nodes():
             n = self.node_stats(name)
             lines.append(f"{name:<32} {n.calls:>7} {n.mean_s * 1e3:>8.2f} {n.max_s * 1e3:>8.2f} "
                          f"{n.errors:>6} {n.respawns:>8}")
         return "\n".join(lines)
+
+
+def _rate(times: deque[float]) -> float:
+    """Messages per second over the span of ``times`` (0 with fewer than two)."""
+    span = times[-1] - times[0] if len(times) >= 2 else 0.0
+    return (len(times) - 1) / span if span > 0 else 0.0
