@@ -60,6 +60,28 @@ def _at_target_lead(lead_s: float | None) -> bool:
     return lead_s is not None and evaluate.in_time(lead_s, TARGET_LEAD_S)
 
 
+def verdict(s: evaluate.DriveScore) -> str:
+    """The result column of one drive. An approaching drive that fails says how: flagged too late
+    (``late (lead 0.47 s < 0.5)``), only at or after the emergence, never flagged, or in time but with a
+    heartbeat gap; one that passes says whether it also meets this bench's targets (lead, bearing)."""
+    if not s.approaching:
+        return "clean" if s.success else "FALSE ALERT" if not s.clean else "GAP"
+    if s.lead_s is None:
+        return "MISSED (never)"
+    if s.lead_s <= 0:
+        return f"after emergence ({-s.lead_s:.2f} s after)"
+    if not evaluate.in_time(s.lead_s):
+        lead = f"{s.lead_s:.2f}"
+        if float(lead) >= evaluate.LEAD_OK_S:  # 0.496 s is short of 0.5 s: not "0.50 s < 0.5"
+            lead = f"{s.lead_s:.3f}"
+        return f"late (lead {lead} s < {evaluate.LEAD_OK_S:g})"
+    if not evaluate.gap_ok(s.max_gap_s):
+        return f"in time, but a heartbeat GAP of {s.max_gap_s:.3f} s"
+    if _at_target_lead(s.lead_s) and (s.bearing_error_deg or 0) < TARGET_BEARING_DEG:
+        return "ok"
+    return "in time (spec), short of target"
+
+
 def _f(value: float | None, fmt: str = "{:.2f}") -> str:
     return "-" if value is None else fmt.format(value)
 
@@ -133,16 +155,10 @@ def main(argv: list[str] | None = None) -> int:
         s = evaluate.score_drive(evaluate.read_alerts(log), truth, name,
                                  evaluate.load_expect(path.parent / "truth.json"))
         scores.append(s)
-        if s.approaching:
-            ok = _at_target_lead(s.lead_s) and (s.bearing_error_deg or 0) < TARGET_BEARING_DEG
-            verdict = "ok" if ok and evaluate.gap_ok(s.max_gap_s) else (
-                "in time (spec), short of target" if s.success else "MISSED")
-        else:
-            verdict = "clean" if s.success else "FALSE ALERT" if not s.clean else "GAP"
         print(f"{name:{width}s} {'approach' if s.approaching else 'negative':8s} {_f(s.t_emerge):>8s} "
               f"{_f(s.t_first_approach):>7s} {_f(s.lead_s):>6s} {_f(s.bearing_error_deg, '{:.1f}'):>7s} "
               f"{_f(s.false_alerts_per_min, '{:.1f}'):>6s} {s.max_gap_s:7.3f} {s.frac_unavailable:7.2f} "
-              f"{truth.frames / dt:6.1f}  {verdict}")
+              f"{truth.frames / dt:6.1f}  {verdict(s)}")
 
     m = evaluate.summarize(scores)
     print()

@@ -32,9 +32,11 @@ One run, on the same drive per image size (960x540 and 1280x720 by default):
    ~2-3 ms more p50 at 960x540);
    ``--compare-predecoded``: the same with the camera's frames decoded before
    the run, i.e. without the host decoding at all, as with DepthAI);
-4. memory flatness: the bench drive looped (its video is a ping-pong of the
-   rendered frames, so the loop is seamless) through the deterministic
-   executor for 10 minutes of drive time, faster than real time; the RSS of
+4. memory flatness: the bench drive looped through the deterministic
+   executor for 10 minutes of drive time, faster than real time (within the
+   60-s video the ping-pong of the rendered frames has no jump, but the video
+   ends at frame 19 of its 178-frame cycle, so each restart, once a drive
+   minute, jumps back 19 frames, 0.63 s of camera motion at once); the RSS of
    the process and its children (the stabiliser's tracker process) is
    sampled at every drive-minute and minute 10 is compared with minute 1.
 
@@ -557,7 +559,10 @@ def print_latency(lat: LatencyFigures, seconds: float, label: str) -> None:
 
 class LoopedDrive(SourceNode):
     """Bench source: a drive's video looped for ``minutes`` of drive time (frame k at k/fps), with
-    the RSS of the process and its children (the tracker process) sampled at every drive-minute."""
+    the RSS of the process and its children (the tracker process) sampled at every drive-minute.
+    Not seamless: the bench video (`pingpong` of UNIQUE_S = 3 s of frames to DRIVE_S = 60 s) ends 19
+    frames into a 178-frame cycle, so each restart jumps back from frame 19 to frame 0 (0.63 s of camera
+    motion at once, once a drive minute)."""
 
     PARAMS = {
         "drive": Param("", "drive.yaml whose video is looped"),
