@@ -51,7 +51,8 @@ def brute_force_background(px, py, light, n=1200):
 PERSON = Cylinder(x=-2.5, y=1.3, radius=0.25, height=1.7, radiance=0.15)
 
 
-@pytest.mark.parametrize("point", [(2.5, -0.3), (1.5, -0.2), (0.5, 0.5), (1.0, 1.0), (-3.0, 3.5), (-2.5, 0.4), (-2.5, 3.0)])
+@pytest.mark.parametrize("point", [(2.5, -0.3), (1.5, -0.2), (0.5, 0.5), (1.0, 1.0), (-3.0, 3.5), (-2.5, 0.4),
+                                   (-2.5, 3.0)])
 def test_person_irradiance_matches_brute_force(point):
     """Unclipped views, including (-2.5, 3.0) which sees the person in front of the wall Y=0."""
     px, py = point

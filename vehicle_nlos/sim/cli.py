@@ -3,7 +3,8 @@
 ``vehicle-nlos sim SCENARIO.yaml OUTDIR`` renders one drive into OUTDIR;
 ``vehicle-nlos sim --all [ROOT]`` renders every ``ROOT/scenarios/*.yaml`` into
 ``ROOT/<name>/`` (ROOT defaults to ``sim_data``), which is how the committed
-drives are regenerated bit-for-bit.
+drives are regenerated: the same videos and people's truth byte for byte, the
+homographies to the last bits of the floats (sim_data/README.md, "Regenerate").
 """
 
 from __future__ import annotations

@@ -23,6 +23,9 @@ calibration_error: {angle_deg: 0.15, height: 0.02}               # error of driv
 
 Every section and key is optional (a person's ``path`` excepted); an unknown key, a value of
 the wrong kind or one the renderer cannot use is a `ConfigError` naming the file and the key.
+Every number has a physically sensible range (`RANGES`, and the columns of the ``speed`` and
+``path`` tables): a negative mount height, a negative cloud amplitude or a reversed gamma is
+refused with the range it should be in, instead of rendering something else without a word.
 
 ``side: right`` renders the mirror image of the same scene: a corner on the right of
 the road, the camera yawed right toward it. Every frame is the left-hand frame flipped
@@ -87,6 +90,106 @@ class Scenario:
         return int(round(self.duration_s * self.fps))
 
 
+@dataclass(frozen=True, slots=True)
+class Span:
+    """A scenario key's physically sensible range: ``lo`` to ``hi``, either end exclusive if ``open_lo`` /
+    ``open_hi``, and with ``zero`` also exactly 0 (the key's "none"); ``note`` says why, in the error."""
+
+    lo: float
+    hi: float
+    unit: str = ""
+    open_lo: bool = False
+    open_hi: bool = False
+    zero: bool = False
+    note: str = ""
+
+    def __contains__(self, value: float) -> bool:
+        if self.zero and value == 0:
+            return True
+        above = value > self.lo if self.open_lo else value >= self.lo
+        below = value < self.hi if self.open_hi else value <= self.hi
+        return above and below
+
+    def expected(self) -> str:
+        """The range as the error states it, e.g. ``0.1 to 3 m`` or ``0 <= value < 90 deg``."""
+        unit = f" {self.unit}" if self.unit else ""
+        if self.open_lo or self.open_hi:
+            text = f"{_fmt(self.lo)} {'<' if self.open_lo else '<='} value {'<' if self.open_hi else '<='} " \
+                   f"{_fmt(self.hi)}{unit}"
+        else:
+            text = f"{_fmt(self.lo)} to {_fmt(self.hi)}{unit}"
+        if self.zero:
+            text = f"0 (none) or {text}"
+        return f"{text}; {self.note}" if self.note else text
+
+    def check(self, value: float, file: Path, key: str) -> None:
+        """Raise the `ConfigError` naming ``file``, ``key`` and the range if ``value`` is outside it."""
+        if value not in self:
+            raise ConfigError(f"value {value!r} out of range", file=file, key=key, expected=self.expected())
+
+
+def _fmt(x: float) -> str:
+    return str(x) if isinstance(x, int) else f"{x:g}"
+
+
+RADIANCE = Span(0.0, 10.0, note="relative radiance, the sky ~1")
+TIME_SCALE = Span(0.5, 600.0, "s")
+# Every numeric key of a section, by "section.key" ("people.radius" for every person's): what a real street,
+# camera and vehicle can have. Each committed scenario is well inside; the tests check that every numeric
+# field of a section has an entry here and that the defaults are inside.
+RANGES: dict[str, Span] = {
+    "camera.width": Span(16, 4096, "px"),
+    "camera.height": Span(16, 4096, "px"),
+    "camera.hfov_deg": Span(1.0, 170.0, "deg", note="a pinhole lens"),
+    "camera.mount_height": Span(0.1, 3.0, "m", note="on a vehicle, below the lowest wall"),
+    "camera.yaw_deg": Span(0.0, 90.0, "deg", note="left, toward the corner; a right-hand corner is side: right"),
+    "camera.pitch_deg": Span(0.0, 90.0, "deg", note="down; 0 = level"),
+    "camera.roll_deg": Span(-45.0, 45.0, "deg"),
+    "vehicle.x": Span(0.0, 20.0, "m", open_lo=True, note="the vehicle drives on the X > 0 side"),
+    "vehicle.y0": Span(-100.0, 0.0, "m", note="the start, before the corner's line Y = 0"),
+    "vibration.angle_deg": Span(0.0, 5.0, "deg"),
+    "vibration.height": Span(0.0, 0.05, "m"),
+    "vibration.speed_gain": Span(0.0, 5.0, "per m/s"),
+    "lighting.sky": RADIANCE,
+    "lighting.horizon": RADIANCE,
+    "lighting.skyline_deg": Span(0.0, 90.0, "deg", open_hi=True),
+    "lighting.wall": RADIANCE,
+    "lighting.wall_height": Span(3.0, 300.0, "m", note="taller than people and camera"),
+    "floor.albedo": Span(0.0, 1.0),
+    "floor.contrast": Span(0.0, 1.0, note="relative std"),
+    "floor.grain": Span(0.0, 1.0, note="relative std"),
+    "floor.sidewalk_width": Span(0.0, 10.0, "m"),
+    "floor.sidewalk_albedo": Span(0.0, 1.0),
+    "floor.joint_spacing": Span(0.05, 5.0, "m", zero=True),
+    "floor.lane_line_x": Span(0.0, 50.0, "m", note="0 = none; a line on the vehicle's side, X > 0"),
+    "floor.texel": Span(0.002, 0.1, "m"),
+    "people.radius": Span(0.05, 1.0, "m"),
+    "people.height": Span(0.3, 2.5, "m"),
+    "people.radiance": RADIANCE,
+    "sensor.full_well": Span(100.0, 1e6, "electrons"),
+    "sensor.read_noise": Span(0.0, 1000.0, "electrons"),
+    "sensor.exposure": Span(0.0, 100.0, open_lo=True, note="linear signal per unit radiance"),
+    "sensor.gamma": Span(1.0, 3.0, note="the encoding is v ** (1/gamma)"),
+    "sensor.exposure_drift": Span(0.0, 0.5, note="relative rms"),
+    "sensor.drift_period_s": TIME_SCALE,
+    "codec.crf": Span(0, 51),
+    "calibration_error.angle_deg": Span(0.0, 5.0, "deg"),
+    "calibration_error.height": Span(0.0, 0.5, "m"),
+    "clouds.amplitude": Span(0.0, 0.5, note="relative rms change of the illumination"),
+    "clouds.period_s": TIME_SCALE,
+    "seed": Span(0, 2 ** 63 - 1),
+    "duration_s": Span(0.0, 3600.0, "s", open_lo=True),
+}
+# the columns of the tables, in order
+SPEED_COLUMNS: tuple[tuple[str, Span], ...] = (("t", Span(0.0, 3600.0, "s")),
+                                               ("v", Span(0.0, 20.0, "m/s", note="forward")))
+PATH_COLUMNS: tuple[tuple[str, Span], ...] = (("t", Span(0.0, 3600.0, "s")), ("x", Span(-100.0, 100.0, "m")),
+                                              ("y", Span(-100.0, 100.0, "m")))
+EXTENT = Span(-200.0, 200.0, "m")
+MAX_TEXELS = 5e7        # texels of the floor's finest level (float32, plus the pyramid and temporaries)
+MAX_WALK_SPEED = 10.0   # m/s between a person's waypoints (a sprint)
+
+
 def _number(value: Any, file: Path, key: str, *, integer: bool = False, positive: bool = False) -> float:
     ok = isinstance(value, (int, float)) and not isinstance(value, bool) and (not integer or isinstance(value, int)) \
         and math.isfinite(value)
@@ -110,7 +213,9 @@ def _ranges(file: Path, checks: list[tuple[str, bool, str]]) -> None:
             raise ConfigError("value out of range", file=file, key=key, expected=expected)
 
 
-def _table(value: Any, width: int, file: Path, key: str) -> tuple[tuple[float, ...], ...]:
+def _table(value: Any, width: int, file: Path, key: str,
+           columns: tuple[tuple[str, Span], ...] = ()) -> tuple[tuple[float, ...], ...]:
+    """Rows of ``width`` numbers; with ``columns`` (name, range), each value in its column's range."""
     if not isinstance(value, list) or not value:
         raise ConfigError("malformed value", file=file, key=key, expected=f"a list of [{width} numbers]")
     rows = []
@@ -118,11 +223,19 @@ def _table(value: Any, width: int, file: Path, key: str) -> tuple[tuple[float, .
         if not isinstance(row, list) or len(row) != width:
             raise ConfigError(f"malformed row {row!r}", file=file, key=f"{key}[{i}]", expected=f"{width} numbers")
         rows.append(tuple(_number(v, file, f"{key}[{i}]") for v in row))
+        for (name, span), v in zip(columns, rows[-1]):
+            if v not in span:
+                raise ConfigError(f"{name} = {v!r} out of range", file=file, key=f"{key}[{i}]",
+                                  expected=f"{name} {span.expected()}")
     return tuple(rows)
 
 
-def _section(doc: dict, key: str, cls: type, file: Path, special: dict[str, Any] | None = None) -> Any:
-    """Build dataclass ``cls`` from mapping ``doc[key]``: numeric fields, plus ``special`` converters."""
+def _section(doc: dict, key: str, cls: type, file: Path, special: dict[str, Any] | None = None,
+             ranges: str | None = None) -> Any:
+    """Build dataclass ``cls`` from mapping ``doc[key]``: numeric fields, plus ``special`` converters.
+
+    A numeric field is checked against ``RANGES["<ranges>.<field>"]`` (``ranges`` defaults to ``key``;
+    the people's sections share ``people``)."""
     raw = doc.get(key, {})
     if raw is None:
         raw = {}
@@ -147,6 +260,9 @@ def _section(doc: dict, key: str, cls: type, file: Path, special: dict[str, Any]
             else:
                 kwargs[name] = _number(v, file, f"{key}.{k}", integer=isinstance(default, int) and
                                        not isinstance(default, bool))
+                span = RANGES.get(f"{ranges or key}.{name}")
+                if span is not None:
+                    span.check(kwargs[name], file, f"{key}.{k}")
     missing = [f.name for f in fields.values() if f.init and f.name not in kwargs
                and f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING]
     if missing:
@@ -171,7 +287,8 @@ def load_scenario(path: str | Path) -> Scenario:
              "lighting", "floor", "clouds", "people", "sensor", "codec", "calibration_error"}
     for k in doc:
         if k not in known:
-            raise ConfigError(f"unknown key {k!r}", file=file, key=str(k), expected="one of " + ", ".join(sorted(known)))
+            raise ConfigError(f"unknown key {k!r}", file=file, key=str(k),
+                              expected="one of " + ", ".join(sorted(known)))
     expect = doc.get("expect")
     if expect not in EXPECT:
         raise ConfigError(f"malformed value {expect!r}", file=file, key="expect", expected=" or ".join(EXPECT))
@@ -183,40 +300,60 @@ def load_scenario(path: str | Path) -> Scenario:
         raise ConfigError(f"malformed value {name!r}", file=file, key="name", expected="a file-name-safe string")
 
     camera = _section(doc, "camera", CameraSpec, file)
-    if camera.width % 8 or camera.height % 8 or camera.width < 16 or camera.height < 16:
+    if camera.width % 8 or camera.height % 8:
         raise ConfigError("unsupported image size", file=file, key="camera.width/height",
                           expected="multiples of 8, at least 16")
     vehicle = _section(doc, "vehicle", VehiclePath, file,
-                       special={"speed": lambda v, k: _table(v, 2, file, k)})
-    if vehicle.x <= 0:
-        raise ConfigError("the vehicle must drive on the X > 0 side", file=file, key="vehicle.x", expected="> 0")
+                       special={"speed": lambda v, k: _table(v, 2, file, k, SPEED_COLUMNS)})
+    if any(b[0] <= a[0] for a, b in zip(vehicle.speed, vehicle.speed[1:])):
+        raise ConfigError("speed times must increase", file=file, key="vehicle.speed", expected="[[t, v], ...]")
     vibration = _section(doc, "vibration", Vibration, file)
     lighting = _section(doc, "lighting", Lighting, file)
-    if lighting.wall_height < 3.0:
-        raise ConfigError("wall too low", file=file, key="lighting.wall_height", expected=">= 3 m (taller than people and camera)")
     floor = _section(doc, "floor", FloorSpec, file,
                      special={"extent": lambda v, k: _table([v], 4, file, k)[0]})
-    clouds = doc.get("clouds", {}) or {}
-    if not isinstance(clouds, dict) or set(clouds) - {"amplitude", "period_s"}:
+    x0, x1, y0, y1 = floor.extent
+    if not all(v in EXTENT for v in floor.extent) or not (x0 < 0 < x1 and y0 < 0 < y1):
+        # the background grid and the paving under the building are laid out from the corner
+        raise ConfigError(f"extent {list(floor.extent)!r} out of range", file=file, key="floor.extent",
+                          expected=f"[X0, X1, Y0, Y1] with X0 < 0 < X1 and Y0 < 0 < Y1 (the corner inside), "
+                                   f"each {EXTENT.expected()}")
+    if (x1 - x0) * (y1 - y0) / floor.texel ** 2 > MAX_TEXELS:
+        raise ConfigError("floor texture too large", file=file, key="floor.texel",
+                          expected=f"at most {MAX_TEXELS:.0e} texels over floor.extent: a coarser texel or a "
+                                   "smaller extent")
+    if floor.lane_line_x >= x1:
+        raise ConfigError("lane line outside the floor", file=file, key="floor.lane_line_x",
+                          expected=f"0 (none) or 0 < value < {x1:g} m (floor.extent's X1)")
+    clouds_raw = doc.get("clouds", {}) or {}
+    if not isinstance(clouds_raw, dict) or set(clouds_raw) - {"amplitude", "period_s"}:
         raise ConfigError("malformed section", file=file, key="clouds", expected="{amplitude, period_s}")
+    clouds = {k: _number(clouds_raw.get(k, default), file, f"clouds.{k}")
+              for k, default in (("amplitude", 0.0), ("period_s", 6.0))}
+    for k, v in clouds.items():
+        RANGES[f"clouds.{k}"].check(v, file, f"clouds.{k}")
     people_raw = doc.get("people", []) or []
     if not isinstance(people_raw, list):
         raise ConfigError("malformed section", file=file, key="people", expected="a list of people")
     people = []
     for i, raw in enumerate(people_raw):
-        person = _section({f"people[{i}]": raw}, f"people[{i}]", PersonSpec, file,
-                          special={"path": lambda v, k, i=i: _table(v, 3, file, f"people[{i}].path")})
+        key = f"people[{i}].path"
+        person = _section({f"people[{i}]": raw}, f"people[{i}]", PersonSpec, file, ranges="people",
+                          special={"path": lambda v, k, key=key: _table(v, 3, file, key, PATH_COLUMNS)})
         if not person.path:
-            raise ConfigError("missing path", file=file, key=f"people[{i}].path", expected="[[t, x, y], ...]")
+            raise ConfigError("missing path", file=file, key=key, expected="[[t, x, y], ...]")
         if any(b[0] <= a[0] for a, b in zip(person.path, person.path[1:])):
-            raise ConfigError("path times must increase", file=file, key=f"people[{i}].path")
+            raise ConfigError("path times must increase", file=file, key=key)
         if any(y <= person.radius for _, _, y in person.path):
             raise ConfigError("people must stay in Y > radius (hidden street or crossing)", file=file,
-                              key=f"people[{i}].path", expected=f"every y > {person.radius}")
+                              key=key, expected=f"every y > {person.radius}")
+        for a, b in zip(person.path, person.path[1:]):
+            speed = math.hypot(b[1] - a[1], b[2] - a[2]) / (b[0] - a[0])
+            if speed > MAX_WALK_SPEED:
+                raise ConfigError(f"{speed:.3g} m/s from t = {a[0]:g} to {b[0]:g} s", file=file, key=key,
+                                  expected=f"at most {MAX_WALK_SPEED:g} m/s between waypoints")
         people.append(person)
-    scene = Scene(lighting=lighting, floor=floor, people=tuple(people),
-                  clouds=_number(clouds.get("amplitude", 0.0), file, "clouds.amplitude"),
-                  cloud_period_s=_number(clouds.get("period_s", 6.0), file, "clouds.period_s", positive=True))
+    scene = Scene(lighting=lighting, floor=floor, people=tuple(people), clouds=clouds["amplitude"],
+                  cloud_period_s=clouds["period_s"])
     sensor = _section(doc, "sensor", SensorSpec, file)
     codec = _section(doc, "codec", CodecSpec, file)
     if codec.name not in CODECS:
@@ -228,28 +365,17 @@ def load_scenario(path: str | Path) -> Scenario:
                           expected="a multiple of 64 for H.264 (or codec ffv1)")
     calib = _section(doc, "calibration_error", CalibrationError, file)
     fps = _number(doc.get("fps", 30.0), file, "fps", positive=True)
+    seed = int(_number(doc.get("seed", 1), file, "seed", integer=True))
+    duration_s = _number(doc.get("duration_s", 10.0), file, "duration_s")
+    RANGES["seed"].check(seed, file, "seed")
+    RANGES["duration_s"].check(duration_s, file, "duration_s")
     _ranges(file, [
         ("fps", MIN_FPS <= fps <= MAX_FPS, f"{MIN_FPS:g} to {MAX_FPS:g} frames/s, as a drive may have"),
-        ("camera.hfov_deg", 0 < camera.hfov_deg < 180, "0 < deg < 180"),
-        ("camera.mount_height", camera.mount_height > 0, "> 0 m"),
-        ("floor.texel", floor.texel > 0, "> 0 m"),
-        ("floor.extent", floor.extent[0] < floor.extent[1] and floor.extent[2] < floor.extent[3],
-         "[X0, X1, Y0, Y1] with X0 < X1 and Y0 < Y1"),
-        ("clouds.amplitude", scene.clouds >= 0, ">= 0"),
-        *[(f"people[{i}].{k}", getattr(person, k) > 0, "> 0 m") for i, person in enumerate(people)
-          for k in ("radius", "height")],
-        ("sensor.full_well", sensor.full_well > 0, "> 0 electrons"),
-        ("sensor.gamma", sensor.gamma > 0, "> 0"),
-        ("sensor.read_noise", sensor.read_noise >= 0, ">= 0 electrons"),
-        ("sensor.drift_period_s", sensor.drift_period_s > 0, "> 0 s"),
-        ("codec.crf", 0 <= codec.crf <= 51, "0..51"),
+        # a drive without frames wrote no video and failed on renaming it
+        ("duration_s", round(duration_s * fps) >= 1, f"at least one frame: >= {1 / fps:.3g} s at {fps:g} frames/s"),
         ("codec.preset", codec.preset in X264_PRESETS, " or ".join(X264_PRESETS)),
-        ("calibration_error.angle_deg", calib.angle_deg >= 0, ">= 0 deg"),
-        ("calibration_error.height", calib.height >= 0, ">= 0 m"),
     ])
     return Scenario(name=name, expect=expect, description=str(doc.get("description", "")), side=side,
-                    seed=int(_number(doc.get("seed", 1), file, "seed", integer=True)),
-                    duration_s=_number(doc.get("duration_s", 10.0), file, "duration_s", positive=True),
-                    fps=fps,
+                    seed=seed, duration_s=duration_s, fps=fps,
                     camera=camera, vehicle=vehicle, vibration=vibration, scene=scene, sensor=sensor,
                     codec=codec, calibration_error=calib, source=file)
