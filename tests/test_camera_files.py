@@ -217,6 +217,78 @@ def test_a_stray_first_image_of_another_size_is_the_one_invalid_frame(tmp_path, 
         assert f"differs from the folder's (most of its first 5 images) {w}x{h}" in out[0].error
 
 
+def _palette_frames(n: int) -> list[np.ndarray]:
+    """Pattern frames in the colours of OpenCV's GIF palette (3-3-2 bits: blue in steps of 85, green and red
+    of 36), so that a GIF holds them exactly and any difference read back is the decoder's."""
+    out = []
+    for f in pattern_frames(n):
+        b = np.rint(f[..., 0] / 85.0) * 85
+        gr = np.minimum(np.rint(f[..., 1:] / 36.0), 7) * 36
+        out.append(np.dstack([b, gr]).astype(np.uint8))
+    return out
+
+
+# the further formats this OpenCV decodes, each written losslessly (a GIF: in its palette)
+FURTHER_FORMATS = {".jp2": [cv2.IMWRITE_JPEG2000_COMPRESSION_X1000, 1000], ".avif": [cv2.IMWRITE_AVIF_QUALITY, 100],
+                   ".gif": [], ".apng": [], ".dib": []}
+
+
+@pytest.mark.parametrize("suffix", list(FURTHER_FORMATS))
+def test_image_folder_reads_the_further_formats_opencv_decodes(tmp_path, suffix):
+    """JPEG 2000, AVIF, GIF, APNG and .dib frames come back as written, in both encodings (they were not
+    listed: a folder of them "holds no images")."""
+    frames = _palette_frames(6)
+    folder = tmp_path / "imgs"
+    folder.mkdir()
+    for k, f in enumerate(frames):
+        assert cv2.imwrite(str(folder / f"{k:06d}{suffix}"), f, FURTHER_FORMATS[suffix])
+    for encoding in ("bgr8", "mono8"):
+        out = read_all(source_for_path(folder, fps=10.0, encoding=encoding))
+        assert len(out) == 6 and all(f.valid for f in out) and [f.seq for f in out] == list(range(6))
+        for f, ref in zip(out, frames):
+            ref = ref if encoding == "bgr8" else gray(ref)
+            assert f.image.dtype == np.uint8 and f.image.shape == ref.shape
+            assert np.abs(f.image.astype(int) - ref).max() <= (0 if encoding == "bgr8" else 1)  # grey: own rounding
+
+
+def test_float_images_come_out_8_bit_as_16_bit_ones_do(tmp_path):
+    """A PFM (floats) is 8-bit as a Radiance .hdr is by imread (1.0 -> 255, saturated) and as a 16-bit PNG is
+    (its top 8 bits): the same picture in each is the same frame. imread's own 8-bit read of a PFM gave 0 and
+    1 (IMREAD_COLOR) or nothing (IMREAD_GRAYSCALE of a colour one). Through a drive.yaml, upper-case suffixes."""
+    frames = pattern_frames(4)
+    bright = [f.astype(np.float32) / 255.0 for f in frames]
+    bright[1][:8, :8] = 3.0  # above white: saturated, as imread does a .hdr's
+    bright[2][:8, :8] = -1.0
+    kinds = {"pfm": ".PFM", "hdr": ".hdr", "png16": ".png"}
+    for kind, suffix in kinds.items():
+        (tmp_path / kind).mkdir()
+        for k, f in enumerate(bright):
+            image = f if kind != "png16" else np.rint(np.clip(f, 0, 1) * 65535).astype(np.uint16)
+            assert cv2.imwrite(str(tmp_path / kind / f"{k:06d}{suffix}"), image)
+    grey_pfm = tmp_path / "pfm_grey"  # one channel: bgr8 is it three times
+    grey_pfm.mkdir()
+    for k, f in enumerate(frames):
+        assert cv2.imwrite(str(grey_pfm / f"{k:06d}.pfm"), gray(f).astype(np.float32) / 255.0)
+    expected = [np.rint(np.clip(f, 0, 1) * 255).astype(np.uint8) for f in bright]
+    for encoding in ("bgr8", "mono8"):
+        got = {}
+        for kind in [*kinds, "pfm_grey"]:
+            path = _drive(tmp_path, kind)
+            d = drive_format.load(path)
+            out = read_all(source_for_drive(d, encoding=encoding))
+            assert len(out) == 4 and all(f.valid and f.image.dtype == np.uint8 for f in out)
+            assert drive_format.frame_count(d) == 4  # what the truth.json beside a drive is held to
+            got[kind] = out
+        for k in range(4):
+            ref = expected[k] if encoding == "bgr8" else gray(expected[k])
+            assert np.array_equal(got["pfm"][k].image, ref)
+            assert np.abs(got["hdr"][k].image.astype(int) - ref).max() <= 1  # RGBE: 8 bits of mantissa
+            assert np.abs(got["png16"][k].image.astype(int) - ref).max() <= 1
+            grey = gray(frames[k])
+            assert np.array_equal(got["pfm_grey"][k].image, grey if encoding == "mono8" else cv2.merge([grey] * 3))
+        assert got["pfm"][1].image[:8, :8].min() == 255 and got["pfm"][2].image[:8, :8].max() == 0
+
+
 # ---------------------------------------------------------------- bags
 
 BAGS = {"sqlite3": "bag2_sqlite", "mcap": "bag2_mcap", "ros1": "bag1.bag", "ros1_mcap": "bag1.mcap"}
@@ -372,6 +444,43 @@ def test_bag_topic_of_the_wrong_type(tmp_path):
         w.write(conn, 1, store.serialize_cdr(store.types["std_msgs/msg/String"](data="hi"), "std_msgs/msg/String"))
     with pytest.raises(SourceError, match="has type std_msgs/msg/String"):
         source_for_path(tmp_path / "strings", topic="/camera/image_raw").open()
+
+
+@pytest.mark.parametrize("storage, name", [("ros1", "REC.BAG"), ("ros1_mcap", "REC.MCAP"), ("mcap", "REC.MCAP"),
+                                           ("sqlite3", "REC.DB3"), ("sqlite3", "folder.bag"),
+                                           ("mcap", "folder.MCAP")])
+def test_bag_suffixes_in_any_case_and_a_rosbag2_folder_whatever_its_name(tmp_path, frames, storage, name):
+    """X.BAG, X.MCAP and X.DB3 passed the drive loader, then rosbags refused them ("Unrecognized storage format
+    '.BAG'"): it picks its reader by the exact suffix. A rosbag2 folder named like a .bag file was opened as a ROS 1
+    file. Each is read through its drive.yaml now."""
+    if name.startswith("folder"):
+        write_bag(tmp_path / name, frames[:5], FPS, storage=storage)
+    elif storage in ("ros1", "ros1_mcap"):
+        write_bag(tmp_path / name, frames[:5], FPS, storage=storage)
+    else:  # the storage file of a rosbag2 folder, on its own
+        folder = write_bag(tmp_path / "bag2", frames[:5], FPS, storage=storage)
+        (file,) = folder.glob(f"*.{'db3' if storage == 'sqlite3' else 'mcap'}")
+        file.rename(tmp_path / name)
+    d = drive_format.load(_drive(tmp_path, name, "/camera/image_raw"))
+    assert d.is_bag and kind_of_path(d.video) == "bag"
+    out = read_all(source_for_drive(d, encoding="bgr8"))
+    assert len(out) == 5 and all(f.valid for f in out)
+    assert all(np.array_equal(f.image, ref) for f, ref in zip(out, frames))
+
+
+def test_a_folder_is_a_bag_by_what_it_holds_not_by_its_name(tmp_path, frames):
+    """A folder of images named ``frames.bag`` is an image folder (its suffix made it a bag, with no metadata.yaml
+    to read); upper-case image and video suffixes are read as their lower-case ones."""
+    write_images(tmp_path / "frames.bag", frames[:4], ext=".PNG")
+    d = drive_format.load(_drive(tmp_path, "frames.bag"))
+    assert not d.is_bag and kind_of_path(d.video) == "images" and drive_format.frame_count(d) == 4
+    assert len(read_all(source_for_drive(d))) == 4
+    write_video(tmp_path / "V.MP4", frames[:6], 15.0, "mp4v")
+    d = drive_format.load(_drive(tmp_path, "V.MP4"))
+    assert kind_of_path(d.video) == "video" and drive_format.frame_count(d) == 6
+    for backend in ("pyav", "opencv"):
+        out = read_all(source_class("video")(d.video, fps=d.fps, backend=backend))
+        assert len(out) == 6 and all(f.valid for f in out)
 
 
 # ---------------------------------------------------------------- drives and the registry

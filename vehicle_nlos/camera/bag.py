@@ -9,6 +9,10 @@ so that the first frame is at 0 s (a stamp behind the frame before it is taken
 as just after it: drive time never runs back); a gap of more than 1.5 nominal
 periods counts as dropped frames. A message that cannot be decoded is an invalid
 frame, not the end of the bag.
+
+The kind of bag is told from the path as drive-format.md does, in any case
+(``X.BAG``, ``X.MCAP``, ``X.DB3``): a folder is a rosbag2 folder whatever its
+name, a file is read by its suffix.
 """
 
 from __future__ import annotations
@@ -137,6 +141,17 @@ class _Ros1Mcap:
         self._file.close()
 
 
+class _BagPath(type(Path())):
+    """The path handed to rosbags, which picks its reader by ``suffix``, compared exactly: X.BAG, X.MCAP and X.DB3
+    were "Unrecognized storage format", and a rosbag2 folder named ``x.bag`` was opened as a ROS 1 file. Here the
+    suffix is in lower case, and none for a folder; the file is still opened by its real name (rosbags reads
+    through its path protocol: ``open``, ``stat``, ``/``)."""
+
+    @property
+    def suffix(self) -> str:
+        return "" if self.is_dir() else super().suffix.lower()
+
+
 def _ros2_name(ros1_name: str) -> str:
     """sensor_msgs/Image -> sensor_msgs/msg/Image, the typestores' names."""
     package, _, name = ros1_name.partition("/")
@@ -168,13 +183,13 @@ class BagSource(Source):
 
         if not self.path.exists():
             raise SourceError(f"{self.path}: no such bag")
-        ros1 = self.path.suffix == ".bag"
-        store = get_typestore(Stores.ROS1_NOETIC if ros1 else Stores.ROS2_HUMBLE)
+        path = _BagPath(self.path)
+        store = get_typestore(Stores.ROS1_NOETIC if path.suffix == ".bag" else Stores.ROS2_HUMBLE)
         try:
             if _Ros1Mcap.holds(self.path):  # `mcap convert` of a ROS 1 bag: rosbags reads ROS 2 MCAP only
                 reader = _Ros1Mcap(self.path, get_typestore(Stores.ROS1_NOETIC))
             else:
-                reader = AnyReader([self.path], default_typestore=store)
+                reader = AnyReader([path], default_typestore=store)
                 reader.open()
         except (AnyReaderError, FileNotFoundError, OSError, ValueError, KeyError) as exc:
             raise SourceError(f"{self.path}: not a readable bag: {exc}") from None
