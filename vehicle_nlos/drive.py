@@ -4,7 +4,8 @@ The contract is ``shared/spec/drive-format.md``; drives made by anyone are
 replayed through this module, so it accepts exactly that format: unknown keys
 are ignored, a missing or malformed required key raises `DriveFormatError`
 naming the file and the key. ``truth.json`` (simulated drives) is loaded by
-`load_truth` when it sits beside the drive.
+`load_truth` when it sits beside the drive, and held against that drive (its
+frame rate and frames) so that a truth of another drive is refused, not scored.
 """
 
 from __future__ import annotations
@@ -59,10 +60,12 @@ class Drive:
 
 
 def is_bag(path: Path) -> bool:
-    """A rosbag2 folder (its metadata.yaml, and no images beside it), an MCAP file, a .db3 or a ROS 1 .bag.
+    """A rosbag2 folder (its metadata.yaml, and no images beside it), an MCAP file, a .db3 or a ROS 1 .bag
+    (suffixes in any case: X.BAG is a bag too).
 
-    A folder of images that also holds a metadata.yaml of its own (a dataset's) is an image folder."""
-    if path.suffix.lower() in BAG_SUFFIXES:
+    A folder is told by what it holds, not by its name (a folder of images named ``frames.bag`` is an image
+    folder); a folder of images that also holds a metadata.yaml of its own (a dataset's) is an image folder."""
+    if path.suffix.lower() in BAG_SUFFIXES and not path.is_dir():
         return True
     if not (path.is_dir() and (path / "metadata.yaml").exists()):
         return False
@@ -253,10 +256,48 @@ def _check_count(entries: list, frames: int, path: Path, key: str, what: str) ->
                                expected=f"one {what} per frame ({frames}, the file's frames)")
 
 
-def load_truth(path: str | Path) -> Truth:
+def frame_count(drive: Drive) -> int | None:
+    """The frames of the drive's video as its files say: the image files the image-folder source reads, or the
+    video container's frame count; None where they do not say (a bag: its frames are its messages' stamps; a
+    container without a count)."""
+    if drive.is_bag:
+        return None
+    if drive.video.is_dir():
+        from vehicle_nlos.camera.images import image_files
+
+        return len(image_files(drive.video))
+    import cv2
+
+    cap = cv2.VideoCapture(str(drive.video))
+    try:
+        n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
+    finally:
+        cap.release()
+    return n if n > 0 else None
+
+
+def check_truth(truth: Truth, drive: Drive, path: str | Path) -> None:
+    """``truth`` (read from ``path``) is of ``drive``: the same frame rate, and one row (and homography) for
+    each frame of its video. The scoring reads a person's row at ``floor(t * fps)`` of the truth's fps for alerts
+    stamped at the drive's, and the replay draws the rows over the drive's frames: a truth.json of 15 fps beside a
+    30 fps drive, or of another length, scored and drew wrong, silently. A bag without an fps, or a video whose
+    container does not count its frames, is not checked for what it does not say."""
+    if drive.fps is not None and not math.isclose(truth.fps, drive.fps, rel_tol=1e-6):
+        raise DriveFormatError(f"fps {truth.fps:g}", file=path, key="fps",
+                               expected=f"{drive.fps:g} frames/s, as its drive {drive.path} says")
+    n = frame_count(drive)
+    if n is not None and truth.frames != n:
+        raise DriveFormatError(f"{truth.frames} frames", file=path, key="frames",
+                               expected=f"{n} frames, one row per frame of its drive's video {drive.video}")
+
+
+def load_truth(path: str | Path, drive: Drive | None = None) -> Truth:
     """Read and validate a truth.json (shared/spec/drive-format.md): everything the scoring and
     the space-time plot read is checked here, so a malformed file is one error naming the key,
-    not a traceback (or a wrong score) later."""
+    not a traceback (or a wrong score) later.
+
+    It is then held against its drive (`check_truth`): ``drive``, or else the ``drive.yaml`` beside it if there
+    is one (where the spec's drives keep it: what the replay and the benches load)."""
     path = Path(path)
     try:
         doc = json.loads(path.read_text())
@@ -283,4 +324,10 @@ def load_truth(path: str | Path) -> Truth:
         for k, cam in enumerate(_truth_list(camera, path, "camera", "frame")):
             _matrix(cam.get("image_to_ground"), (3, 3), path, f"camera[{k}].image_to_ground")
         _check_count(camera, int(frames), path, "camera", "homography")
-    return Truth(fps=float(fps), frames=int(frames), people=people, camera=camera)
+    truth = Truth(fps=float(fps), frames=int(frames), people=people, camera=camera)
+    beside = path.parent / "drive.yaml"
+    if drive is None and beside.is_file():
+        drive = load(beside)
+    if drive is not None:
+        check_truth(truth, drive, path)
+    return truth

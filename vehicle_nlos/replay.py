@@ -121,22 +121,6 @@ class _FrameCounter:
             self.first = (self.latest, msg)
 
 
-def frame_count(d: drive_format.Drive) -> int | None:
-    """Frames in the drive's video, when the container says (for the progress bar)."""
-    if d.video.is_dir() and not d.is_bag:
-        from vehicle_nlos.camera.images import IMAGE_SUFFIXES
-
-        return sum(1 for p in d.video.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
-    if d.is_bag:
-        return None
-    import cv2
-
-    cap = cv2.VideoCapture(str(d.video))
-    n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
-    cap.release()
-    return n if n > 0 else None
-
-
 def _frames_in_span(n: int | None, fps: float | None, start: float, duration: float | None) -> int | None:
     """Of ``n`` frames at ``fps``, those stamped in ``[start, start + duration)`` (what the replay publishes)."""
     if n is None or fps is None:
@@ -161,7 +145,7 @@ def replay(drive_path: str | Path, *, can_log: str | Path | None = None, out: st
     if can_log and Path(can_log).suffix != ".log":
         raise ConfigError("the CAN log must be a candump -L file", file=can_log, key="--can-log",
                           expected="a path ending in .log")
-    known = frame_count(d) if start or progress else None  # opens the video: once
+    known = drive_format.frame_count(d) if start or progress else None  # opens the video: once
     if start and known is not None and d.fps and start >= known / d.fps:  # before anything is opened or written
         raise ConfigError(f"no frame to replay from {start} s on", file=d.path, key="start",
                           expected=f"a start within the drive ({known} frames)")
@@ -169,7 +153,7 @@ def replay(drive_path: str | Path, *, can_log: str | Path | None = None, out: st
     truth = None
     if out_dir:
         if d.truth_path.exists():  # drawn at the end: a malformed one is refused before the replay, not after
-            truth = drive_format.load_truth(d.truth_path)
+            truth = drive_format.load_truth(d.truth_path, drive=d)
         try:
             out_dir.mkdir(parents=True, exist_ok=True)
         except OSError as exc:

@@ -1,4 +1,9 @@
-"""A folder of images, one frame per file, in name order; frame k is at k / fps."""
+"""A folder of images, one frame per file, in name order; frame k is at k / fps.
+
+Every file comes out 8-bit, as from the other sources: cv2.imread itself keeps the top 8 bits of 16-bit
+PNG/TIFF/JPEG 2000 and 10/12-bit AVIF, and maps a Radiance .hdr's floats by 1.0 -> 255 (saturated); a PFM
+(floats too) is mapped here the same way. An animated GIF/APNG is one frame: its first.
+"""
 
 from __future__ import annotations
 
@@ -11,8 +16,13 @@ import numpy as np
 from vehicle_nlos.camera.base import Frame, Source
 from vehicle_nlos.errors import SourceError
 
-IMAGE_SUFFIXES = frozenset({".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm", ".ppm", ".pnm",
-                            ".webp"})
+# What this OpenCV's imread decodes right in both encodings (checked against FFmpeg's decoders and lossless
+# round trips). Not here: Sun raster .sr/.ras (a grey one reads as zeros with IMREAD_GRAYSCALE), .pam (a standard
+# RGB one reads with red and blue swapped in colour), .exr (no OpenEXR in the wheel, and off unless an environment
+# variable says otherwise).
+IMAGE_SUFFIXES = frozenset({".png", ".apng", ".jpg", ".jpeg", ".jpe", ".bmp", ".dib", ".tif", ".tiff", ".pbm",
+                            ".pgm", ".ppm", ".pnm", ".webp", ".jp2", ".j2k", ".avif", ".gif", ".hdr", ".pfm"})
+FLOAT_SUFFIXES = frozenset({".pfm"})  # read as stored and made 8-bit here: imread's own 8-bit read of them is wrong
 SIZE_PROBE = 5  # images read at open to find the folder's frame size
 
 
@@ -44,13 +54,12 @@ class ImageFolderSource(Source):
     def _open(self) -> None:
         if not self.path.is_dir():
             raise SourceError(f"{self.path}: no such image folder")
-        self._files = sorted((p for p in self.path.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES),
-                             key=lambda p: p.name)
+        self._files = image_files(self.path)
         if not self._files:
             raise SourceError(f"{self.path}: the folder holds no images (expected files ending in "
                               f"{', '.join(sorted(IMAGE_SUFFIXES))}; a rosbag2 folder needs its metadata.yaml)")
         self._k = 0
-        self._probed = {k: cv2.imread(str(f), self._flag) for k, f in enumerate(self._files[:SIZE_PROBE])}
+        self._probed = {k: self._imread(f) for k, f in enumerate(self._files[:SIZE_PROBE])}
         shapes = [im.shape for im in self._probed.values() if im is not None]
         if shapes:
             counts = Counter(shapes)
@@ -62,11 +71,45 @@ class ImageFolderSource(Source):
             return None
         k, file = self._k, self._files[self._k]
         self._k += 1
-        image = self._probed.pop(k) if k in self._probed else cv2.imread(str(file), self._flag)  # read at open
+        image = self._probed.pop(k) if k in self._probed else self._imread(file)  # read at open
         if image is None:
             return Frame(None, k / self.fps, k, error=f"{file.name}: not a readable image")
         return Frame(image, k / self.fps, k)
 
+    def _imread(self, file: Path) -> np.ndarray | None:
+        """``file`` in the source's encoding, or None if it cannot be read.
+
+        A PFM is read as stored: imread's IMREAD_COLOR truncates its floats to 0 and 1, and its IMREAD_GRAYSCALE
+        fails on a colour one. Its floats then go the way imread takes a Radiance .hdr's, so that both come out
+        alike: to 8-bit colour by 1.0 -> 255, then to grey.
+        """
+        if file.suffix.lower() not in FLOAT_SUFFIXES:
+            return cv2.imread(str(file), self._flag)
+        image = cv2.imread(str(file), cv2.IMREAD_UNCHANGED)
+        if image is None or image.dtype != np.float32:  # not a PFM after all: imread reads it by its content
+            return None if image is None else cv2.imread(str(file), self._flag)
+        image = float_to_8bit(image)
+        if image.ndim == 2 and self.encoding == "bgr8":
+            return cv2.cvtColor(image, cv2.COLOR_GRAY2BGR)
+        if image.ndim == 3 and self.encoding == "mono8":
+            return cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+        return image
+
     def _close(self) -> None:
         self._files = []
         self._probed = {}
+
+
+def image_files(folder: Path) -> list[Path]:
+    """The frames of an image folder: its files with an image suffix (in any case), sorted by name."""
+    return sorted((p for p in Path(folder).iterdir() if p.suffix.lower() in IMAGE_SUFFIXES and p.is_file()),
+                  key=lambda p: p.name)
+
+
+def float_to_8bit(image: np.ndarray) -> np.ndarray:
+    """A float image (1.0 white) as uint8, as OpenCV's ``convertTo(CV_8U, 255)`` makes a Radiance .hdr's: rounded,
+    saturated (what an HDR holds above 1.0 is white), NaN black. A fixed scale, never one per frame: the detector
+    compares the brightness of one frame with the next."""
+    scaled = np.nan_to_num(np.asarray(image, dtype=np.float32) * np.float32(255.0), nan=0.0, posinf=255.0,
+                           neginf=0.0)
+    return np.rint(np.clip(scaled, 0.0, 255.0)).astype(np.uint8)
