@@ -1,16 +1,27 @@
-"""Noise of the committed parked drives as decoded: per-pixel temporal std and block correlation.
+"""Noise of the committed parked drives as decoded: per-pixel noise two ways, and block correlation.
 
 For each drive: decode with OpenCV, take the observation region (quarter disc of 3 m,
-from the truth homography of frame 0; the camera is parked), and print the
-per-pixel temporal standard deviation of frame-to-frame differences / sqrt(2) and
-the ratio std(8x8 block means) / (per-pixel std / 8), which is 1 for independent
-pixels and larger when the codec correlates the noise within blocks.
+from the truth homography of frame 0; the camera is parked), and print, over the first
+3 s (90 frames):
+
+- the std of frame-to-frame differences / sqrt(2): the per-pixel noise if frames were
+  independent; H.264 carries much of a frame's error into the next, so it understates it;
+- the rms over pixels of each pixel's std about its own temporal mean (what a background
+  averaged over seconds sees), and in brackets the same with each frame's region mean
+  removed (a global exposure change taken out);
+- the block correlation of each, std(8x8 block means) / (per-pixel std / 8), which is 1
+  for independent pixels and larger when the codec correlates the noise within blocks;
+- the std about the temporal mean over the whole drive (on a drive where a person
+  emerges, the person is in it too).
+
+These are the columns of sim_data/README.md's noise table.
 Usage: python bench/sim_noise.py [DRIVE_DIR ...]
 """
 
 from __future__ import annotations
 
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -22,17 +33,50 @@ ROOT = Path(__file__).resolve().parents[1] / "sim_data"
 DEFAULT = ("parked_approach_lossless", "parked_empty", "parked_cheap_camera_empty", "parked_heavy_compression_empty")
 
 
-def measure(folder: Path, frames: int = 90) -> tuple[float, float, float]:
-    d = drive_format.load(folder / "drive.yaml")
-    truth = drive_format.load_truth(d.truth_path)
+@dataclass(frozen=True)
+class Noise:
+    grey: float  # mean grey level of the region
+    diff: float  # frame difference / sqrt 2
+    diff_blocks: float  # its block correlation
+    about_mean: float  # std about each pixel's temporal mean
+    about_mean_local: float  # ... with each frame's region mean removed
+    mean_blocks: float  # block correlation of the deviations from the mean
+    whole_drive: float  # std about the temporal mean over every frame
+    frames: int  # frames of the whole drive
+
+
+def _decode(d: drive_format.Drive) -> np.ndarray:
     cap = cv2.VideoCapture(str(d.video))
     imgs = []
-    for _ in range(frames):
+    while True:
         ok, img = cap.read()
         if not ok:
             break
-        imgs.append(img[..., 0].astype(np.float64))
-    F = np.array(imgs)
+        imgs.append(img[..., 0].astype(np.float32))
+    cap.release()
+    return np.array(imgs)
+
+
+def _about_mean(F: np.ndarray, region: np.ndarray) -> tuple[np.ndarray, float]:
+    """Deviations of each pixel from its temporal mean, and their rms over the region (per-pixel std, ddof 1)."""
+    dev = F - F.mean(axis=0, dtype=np.float64)
+    return dev, float(np.sqrt((dev[:, region].astype(np.float64) ** 2).mean() * len(F) / (len(F) - 1)))
+
+
+def _block_ratio(A: np.ndarray, region: np.ndarray, pix: float) -> float:
+    """std of the 8x8 block means of ``A`` inside ``region`` over (per-pixel std / 8)."""
+    h, w = A.shape[1:]
+    bh, bw = h // 8, w // 8
+    blocks = A[:, :bh * 8, :bw * 8].reshape(len(A), bh, 8, bw, 8).mean(axis=(2, 4))
+    inside = region[:bh * 8, :bw * 8].reshape(bh, 8, bw, 8).all(axis=(1, 3))
+    return float(blocks[:, inside].std() / (pix / 8))
+
+
+def measure(folder: Path, frames: int = 90) -> Noise:
+    d = drive_format.load(folder / "drive.yaml")
+    truth = drive_format.load_truth(d.truth_path, drive=d)
+    every = _decode(d)
+    F = every[:frames]
     h, w = F.shape[1:]
     u, v = np.meshgrid(np.arange(w), np.arange(h))
     g = np.stack([u, v, np.ones_like(u)], -1) @ truth.homography(0).T
@@ -40,21 +84,25 @@ def measure(folder: Path, frames: int = 90) -> tuple[float, float, float]:
     region = (X >= 0) & (Y <= 0) & (np.hypot(X, Y) < 3.0) & (v > h // 4)
     diff = np.diff(F, axis=0) / np.sqrt(2)
     pix = float(diff[:, region].std())
-    # 8x8 blocks fully inside the region
-    bh, bw = h // 8, w // 8
-    blocks = diff[:, :bh * 8, :bw * 8].reshape(len(diff), bh, 8, bw, 8).mean(axis=(2, 4))
-    inside = region[:bh * 8, :bw * 8].reshape(bh, 8, bw, 8).all(axis=(1, 3))
-    ratio = float(blocks[:, inside].std() / (pix / 8))
-    return float(F[:, region].mean()), pix, ratio
+    dev, about = _about_mean(F, region)
+    local = F - (F[:, region].mean(axis=1) - F[:, region].mean())[:, None, None]
+    _, about_local = _about_mean(local, region)
+    _, whole = _about_mean(every, region)
+    return Noise(grey=float(F[:, region].mean()), diff=pix, diff_blocks=_block_ratio(diff, region, pix),
+                 about_mean=about, about_mean_local=about_local, mean_blocks=_block_ratio(dev, region, about),
+                 whole_drive=whole, frames=len(every))
 
 
 def main() -> None:
     names = sys.argv[1:] or DEFAULT
-    print("drive                              grey   noise/px   block-correlation")
+    print("drive                              grey  diff/sqrt2 (block)  about the mean, 3 s (block)  "
+          "[region mean removed]  whole drive")
     for name in names:
         folder = Path(name) if Path(name).is_dir() else ROOT / name
-        grey, pix, ratio = measure(folder)
-        print(f"{folder.name:<34} {grey:5.1f}   {pix:8.2f}   {ratio:8.2f}")
+        n = measure(folder)
+        print(f"{folder.name:<34} {n.grey:5.1f}  {n.diff:6.2f} ({n.diff_blocks:4.2f})     {n.about_mean:6.2f} "
+              f"({n.mean_blocks:4.2f})              [{n.about_mean_local:4.2f}]                 "
+              f"{n.whole_drive:5.2f} ({n.frames} frames)")
 
 
 if __name__ == "__main__":
