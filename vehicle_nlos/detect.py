@@ -260,10 +260,16 @@ def z_threshold(p_false_alarm: float, n_bins: float) -> float:
 def step_filter(x: np.ndarray, bin_rad: float, guard: int, window: int) -> np.ndarray:
     """Matched filter for a compact hidden target: the floor-brightness step across each bearing.
 
-    ``C(b) = sum_{b' <= b} x(b') * bin`` is the hidden light reaching floor angles up to b
-    (grey levels); a target of angular width <= 2 * guard + 1 bins at bin i is a step in C,
+    ``C[j] = sum_{j' <= j} x[j'] * bin`` is the hidden light reaching floor angles up to the upper
+    edge of bin j (grey levels); a target of angular width <= 2 * guard + 1 bins is a step in C,
     and ``D[i] = mean(C[i+guard+1 : i+guard+1+window]) - mean(C[i-guard-window : i-guard])``
-    estimates its height. C is 0 below bearing 0 (the wall) and constant above 90 deg.
+    estimates its height. The gap between the windows holds bins i-guard .. i+guard+1, so a
+    symmetric target peaks D half a bin (1 deg) toward the wall from its bearing: windows
+    symmetric about bin i (the right one from ``C[i+guard]``) remove that bias, but measured on the
+    replayed profiles of 100 reseeded drives (bench/detection.py --reseed 1000-4000) they also
+    turned 2 more of 40 negatives into a false APPROACHING (13/60 approaches in time against
+    11/60), with the thresholds tuned on these windows; so they stay until a re-tuning is checked
+    on new held-out drives. C is 0 below bearing 0 (the wall) and constant above 90 deg.
     Because x is a derivative of the floor brightness, its noise nearly cancels in C's
     differences: D is far less noisy than any single bin of x.
     """
