@@ -16,9 +16,9 @@ once it has ``warmup_frames`` observations: a running mean of k frames adds
 
 The residual is ``y - g * bg`` with the background *before* this frame's
 update (so the frame is not subtracted from itself) and ``g`` the frame's
-global gain, the count-weighted ``sum(y) / sum(bg)`` over warmed cells: a slow
-exposure or cloud change scales the textured floor and would otherwise leave a
-texture-shaped residual; ``g`` removes it and the constant column of the
+global gain, the count-weighted ``sum(y) / sum(bg)`` over the cells that have a
+background (seen at least once before): a slow exposure or cloud change scales
+the textured floor and would otherwise leave a texture-shaped residual; ``g`` removes it and the constant column of the
 inference absorbs what is left. A hidden person changes the floor by ~0.1%,
 so ``g`` takes from them only their mean over the region.
 

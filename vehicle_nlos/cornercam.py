@@ -223,7 +223,8 @@ class StaircaseRows:
 
 @dataclass(slots=True)
 class Profile:
-    """One frame's estimate: MAP ``x`` and posterior ``std`` per bearing bin, and what it rests on."""
+    """One frame's estimate per bearing bin: MAP ``x``, its spread under the noise ``std`` (the module
+    doc) and the posterior std, and what it rests on."""
 
     bearings_deg: np.ndarray
     x: np.ndarray

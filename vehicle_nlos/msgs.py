@@ -144,7 +144,8 @@ class Residual(_CellWeights, Message):
 
 @dataclass(slots=True, kw_only=True)
 class BearingProfile(Message):
-    """MAP estimate of the hidden 1-D image x(b) with per-bin posterior std."""
+    """MAP estimate of the hidden 1-D image x(b), per bin with its spread under the noise (``std``) and
+    its posterior std."""
 
     bearings_deg: np.ndarray  # (N,) bin centres, 0..90
     x: np.ndarray  # (N,) MAP estimate (grey levels per radian of bearing)
