@@ -81,8 +81,9 @@ of the error are N(0, 1) (tested: narrow, two and broad targets; on the sim's
 empty parked H.264 drive rms z 0.91, one |z| of 4.04 in 255 frames x 45 bins;
 crf 30 video is worse: its I-frames refresh the compression noise the
 background learnt, and for ~0.5 s every bin's |z| is 1.3-3x larger -- a
-per-frame spread across bins, as the detector measures, catches that). ``std`` is what a detector or a Kalman filter over time needs as
-measurement noise, so `msgs.BearingProfile.std` carries it.
+per-frame spread across bins, as the detector measures, catches that).
+``std`` is what a detector or a Kalman filter over time needs as measurement
+noise, so `msgs.BearingProfile.std` carries it.
 
 sigma. A person in the sim 1.5-3 m from the corner changes the floor by
 0.1-0.27 grey levels over 10-20 deg of bearing: x of only 0.3-0.6 levels/rad
