@@ -209,6 +209,7 @@ def test_damaged_frames_are_survived_reported_and_unavailable(tmp_path: Path) ->
     inline = replay(drive, can_log=tmp_path / "inline.log", params=["stabilizer.tracker_process:=false"])
     assert child.frames == inline.frames == 90
     assert (tmp_path / "child.log").read_bytes() == (tmp_path / "inline.log").read_bytes()
+    assert [d.seq for d in child.detections] == list(range(90))  # a detection for every frame, damaged ones too
     for d in child.detections:
         if d.seq in damage:
             assert d.level == msgs.AlertLevel.UNAVAILABLE and d.faults & msgs.Fault.CORRUPT_FRAME, d.seq
@@ -280,25 +281,67 @@ def test_ctrl_c_keeps_what_was_replayed(tmp_path: Path) -> None:
     frames replayed until then, the summary says so, exit status 130 (it exited silently, alerts.csv,
     spacetime.png and overlay.png never written, and the tracker process died with a traceback)."""
     import os
+    import pty
+    import re
     import signal
     import subprocess
     import sys
+    import threading
     import time
 
     out = tmp_path / "out"
-    proc = subprocess.Popen([sys.executable, "-m", "vehicle_nlos.cli", "replay", str(DRIVE), "--out", str(out),
-                             "--can-log", str(tmp_path / "can.log"), "--realtime"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    # stderr on a terminal: the replay draws its progress bar there ("60/300" once 60 frames are done),
+    # which says when it is running and how far, however long the start-up takes on a busy machine
+    master, slave = pty.openpty()
+    proc = subprocess.Popen([sys.executable, "-X", "faulthandler", "-m", "vehicle_nlos.cli", "replay", str(DRIVE),
+                             "--out", str(out), "--can-log", str(tmp_path / "can.log"), "--realtime"],
+                            stdout=subprocess.PIPE, stderr=slave, text=True, start_new_session=True)
+    os.close(slave)
+    err = bytearray()
+
+    def drain() -> None:
+        while True:
+            try:
+                chunk = os.read(master, 4096)
+            except OSError:  # EIO: the child has closed its end
+                return
+            if not chunk:
+                return
+            err.extend(chunk)
+
+    reader = threading.Thread(target=drain, daemon=True)
+    reader.start()
+
+    def frames_done() -> int:
+        return max((int(n) for n in re.findall(rb"(\d+)/300 ", bytes(err))), default=0)
+
     try:
-        time.sleep(5.0)  # start-up and a few seconds of the drive's 10, paced at its own rate
+        deadline = time.monotonic() + 120
+        while frames_done() < 60 and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.05)
+        done = frames_done()
+        assert 60 <= done < 300, bytes(err).decode(errors="replace")  # 2 s of the drive's 10, paced at its rate
         os.killpg(proc.pid, signal.SIGINT)
-        stdout, stderr = proc.communicate(timeout=60)
+        try:
+            stdout, _ = proc.communicate(timeout=60)
+        except subprocess.TimeoutExpired:
+            os.kill(proc.pid, signal.SIGABRT)  # -X faulthandler: where each of its threads waits, onto stderr
+            proc.wait(timeout=30)
+            reader.join(timeout=10)
+            pytest.fail("the replay did not end within 60 s of Ctrl-C; its threads:\n"
+                        + bytes(err).decode(errors="replace")[-3000:])
     finally:
         proc.kill()
+        reader.join(timeout=10)
+        os.close(master)
+    stderr = bytes(err).decode(errors="replace")
     assert proc.returncode == 130, stderr
-    assert "interrupted (Ctrl-C) after" in stdout and "Traceback" not in stderr, stderr
-    rows = (out / "alerts.csv").read_text().splitlines()
-    assert 30 < len(rows) < 300
+    assert "Traceback" not in stderr, stderr
+    said = re.search(r"interrupted \(Ctrl-C\) after (\d+) frames", stdout)
+    assert said, stdout
+    replayed = int(said.group(1))
+    rows = (out / "alerts.csv").read_text().splitlines()[1:]  # after the header, a row per frame replayed
+    assert done <= replayed < 300 and len(rows) == replayed  # the frame Ctrl-C cut short is not counted
     assert {p.name for p in out.iterdir()} >= {"alerts.csv", "overlay.png", "recording.mcap", "spacetime.png"}
 
 

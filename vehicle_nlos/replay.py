@@ -241,7 +241,9 @@ def replay(drive_path: str | Path, *, can_log: str | Path | None = None, out: st
         if bar:
             bar(frames.n, frames.n)
             bar.close()
-    result.frames, result.decoded = frames.n, frames.valid
+    # Ctrl-C can cut a frame short between the camera and the detector: the frames replayed are those decided
+    n = min(frames.n, len(result.detections)) if result.interrupted else frames.n
+    result.frames, result.decoded = n, min(frames.valid, n)
     if not frames.n and not result.interrupted:
         raise ConfigError(f"no frame to replay from {start} s on" if start else "the drive has no frames",
                           file=d.path, key="start" if start else "video",
