@@ -27,29 +27,33 @@ H, W = 96, 160
 
 
 def test_latest_slot_slow_consumer_gets_the_newest_frame():
-    """A producer at ~1 kHz, a consumer at ~50 Hz: the consumer never sees a backlog."""
+    """A producer at ~1 kHz, a consumer at ~50 Hz: the consumer never sees a backlog. Each take gives a
+    frame at least as new as the newest one put before it (a queue would hand out the oldest), whatever
+    the machine's load does to the two rates."""
     slot = LatestSlot()
     produced = 300
-    put_at: dict[int, float] = {}
+    newest_put = [-1]  # the seq of the last frame put so far
 
     def produce():
         for k in range(produced):
-            put_at[k] = time.monotonic()
             slot.put(Frame(np.full((2, 2), k % 256, np.uint8), k / 1000, k))
+            newest_put[0] = k
             time.sleep(0.001)
 
     t = threading.Thread(target=produce)
     t.start()
     got = []
     while t.is_alive() or got[-1].seq < produced - 1:
+        before = newest_put[0]
         frame = slot.take(timeout=0.5)
         assert frame is not None
+        assert frame.seq >= before, (frame.seq, before)  # the newest, not the oldest waiting
         got.append(frame)
         time.sleep(0.02)  # slow consumer
     t.join()
     seqs = [f.seq for f in got]
     assert seqs == sorted(set(seqs)) and seqs[-1] == produced - 1
-    assert len(got) < produced / 3  # most frames were skipped, not queued
+    assert len(got) < produced and sum(f.dropped for f in got) > 0  # frames were skipped, not queued
     assert len(got) + sum(f.dropped for f in got) == produced  # and every skip was counted
     for a, b in zip(got, got[1:]):
         assert b.dropped == b.seq - a.seq - 1

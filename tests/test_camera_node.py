@@ -100,7 +100,9 @@ def test_depthai_replay_video_feeds_the_node(tmp_path):
 
 
 def test_depthai_replay_in_the_threaded_executor(tmp_path):
-    """Live-style run: the node polls in its own thread; every frame arrives, then the source ends."""
+    """Live-style run: the node polls in its own thread; the frames arrive in order, then the source ends.
+    The replay plays at 60 fps into a queue of one (newest wins): a frame the poll thread was too late for
+    (a busy machine: 15 of 20 arrived) is not queued up but counted as dropped before the next one."""
     write_video(tmp_path / "rec.mp4", pattern_frames(20), 30.0, "h264")
     ex = ThreadedExecutor()
     ex.add_node(CameraIngest("camera_ingest", params={"source": "depthai", "path": str(tmp_path / "rec.mp4"),
@@ -108,23 +110,28 @@ def test_depthai_replay_in_the_threaded_executor(tmp_path):
     seen: list[Image] = []
     ex.subscribe("/camera/image_raw", seen.append, depth=1000)
     ex.run(duration_s=20.0, until_sources_done=True, handle_signals=False)
-    assert 10 <= len(seen) <= 20 and all(m.valid for m in seen)
-    assert [m.seq for m in seen] == sorted({m.seq for m in seen})
+    seqs = [m.seq for m in seen]
+    assert seen and all(m.valid for m in seen) and seqs == sorted(set(seqs)) and 0 <= seqs[0] <= seqs[-1] <= 19
+    assert all(b.dropped == b.seq - a.seq - 1 for a, b in zip(seen, seen[1:]))  # every frame seen or counted
 
 
 def test_a_file_on_the_live_executor_plays_at_its_own_rate(tmp_path):
     """`vehicle-nlos launch launch/replay.launch.yaml drive:=...` runs a file live: its frames come
     at their drive times, as a camera's would (unpaced, a slow subscriber's keep-last queue of one
-    kept 11 of a drive's 300 frames)."""
+    kept 11 of a drive's 300 frames). Frame k is published no sooner than k / fps after the first,
+    which is no sooner than the run began: lower bounds, which a busy machine cannot break."""
     write_video(tmp_path / "v.mp4", pattern_frames(15), 30.0, "h264")
     ex = ThreadedExecutor()
     ex.add_node(CameraIngest("camera_ingest", params={"path": str(tmp_path / "v.mp4"), "fps": 30.0}))
     arrivals: list[tuple[float, int]] = []
-    ex.subscribe("/camera/image_raw", lambda m: arrivals.append((time.monotonic(), m.seq)), depth=1)
-    ex.run(duration_s=20.0, until_sources_done=True, handle_signals=False)
-    assert [s for _, s in arrivals] == list(range(15))  # a queue of one loses nothing at that pace
-    span = arrivals[-1][0] - arrivals[0][0]
-    assert 14 / 30 - 0.02 <= span < 14 / 30 + 0.5
+    ex.subscribe("/camera/image_raw", lambda m: arrivals.append((time.monotonic(), m.seq)), depth=100)
+    t0 = time.monotonic()
+    ex.run(duration_s=60.0, until_sources_done=True, handle_signals=False)
+    assert [s for _, s in arrivals] == list(range(15))
+    times = np.array([t for t, _ in arrivals])
+    assert np.all(times - t0 >= np.arange(15) / 30)  # never ahead of the drive's clock
+    assert np.median(np.diff(times)) > 0.5 / 30  # a frame period apart (unpaced: the decode's few ms)
+    assert times[-1] - times[0] < 14 / 30 + 5.0  # and not held back (a second per frame, say)
 
 
 @NO_OAK
@@ -178,7 +185,7 @@ def test_a_dropped_camera_publishes_invalid_frames_and_reconnects_with_backoff(t
     monkeypatch.setattr(cv2, "VideoCapture", UnpluggableCamera)
     ex = DeterministicExecutor()
     ex.add_node(CameraIngest("camera_ingest", params={
-        "source": "v4l2", "device": str(tmp_path / "video0"), "reconnect_min_s": 0.05, "reconnect_max_s": 1.0}))
+        "source": "v4l2", "device": str(tmp_path / "video0"), "reconnect_min_s": 0.05, "reconnect_max_s": 5.0}))
     seen: list[Image] = []
     ex.subscribe("/camera/image_raw", seen.append)
     deadline = time.monotonic() + 10.0
@@ -197,7 +204,7 @@ def test_a_dropped_camera_publishes_invalid_frames_and_reconnects_with_backoff(t
     gaps = np.diff(UnpluggableCamera.opens)
     assert len(UnpluggableCamera.opens) == 4
     assert gaps[0] >= 0.05 and gaps[1] >= 0.1 and gaps[2] >= 0.2  # never sooner than the back-off
-    assert gaps[2] < 1.0  # and not much later (loose: the machine is shared)
+    assert gaps[2] < 2.0  # and not at the 5 s cap (loose: the machine is shared)
     assert all(b.stamp >= a.stamp for a, b in zip(seen, seen[1:]))  # one clock throughout
     assert any("reconnected" in r.getMessage() for r in caplog.records)
 
@@ -250,7 +257,9 @@ def test_a_stalled_camera_publishes_invalid_frames_until_frames_return(tmp_path,
     valid = [m.valid for m in seen]
     gap = valid.index(False)
     back = valid.index(True, gap)
-    assert gap >= 1 and 2 <= back - gap <= 7  # ~0.5 s of stall at one invalid frame per 0.1 s poll
+    assert gap >= 1 and back - gap >= 2  # ~0.5 s of stall ...
+    stamps = [m.stamp for m in seen[gap:back]]  # (a placeholder is stamped when it is published)
+    assert all(b - a >= 0.09 for a, b in zip(stamps, stamps[1:]))  # ... at one invalid frame per 0.1 s poll
     assert len(UnpluggableCamera.opens) == 1  # a stall is not a reconnect
     # a placeholder says why: no frames (it was taken downstream for a corrupt frame)
     assert all(m.faults == Fault.NO_FRAMES for m in seen[gap:back]) and seen[0].faults == Fault.NONE

@@ -151,7 +151,7 @@ def test_encode_errors_are_clear(codec):
     full = {"ALERT_LEVEL": 0, "BEARING": 1.0, "BEARING_RATE": 0.0, "CONFIDENCE": 0.0}
     with pytest.raises(CanError, match="BEARING"):
         codec.encode("NLOS_ALERT", {"ALERT_LEVEL": 0}, 0)
-    with pytest.raises(CanError, match="BEARING"):
+    with pytest.raises(CanError, match="BEARING.*90"):  # out of the DBC's range, not missing
         codec.encode("NLOS_ALERT", {**full, "BEARING": 91.0}, 0)
     with pytest.raises(CanError, match="non-finite"):
         codec.encode("NLOS_ALERT", {**full, "BEARING": float("nan")}, 0)

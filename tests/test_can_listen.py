@@ -154,11 +154,12 @@ def test_listen_errors_are_one_line(tmp_path, capsys):
 
 
 def test_listen_live_on_a_virtual_bus(codec, capsys):
-    """Live: frames on a virtual bus are decoded; when the sender stops, a timeout is reported."""
+    """Live: frames on a virtual bus are decoded; when the sender stops, a timeout is reported (the
+    listener runs 3 s: ample time after the 0.6 s of sending, on a busy machine too)."""
     channel = "listen-live"
     result = {}
     listener = threading.Thread(target=lambda: result.setdefault("rc", cli.main(
-        ["listen", "--interface", "virtual", "--channel", channel, "--duration", "1.5", "--json"])))
+        ["listen", "--interface", "virtual", "--channel", channel, "--duration", "3", "--json"])))
     listener.start()
     deadline = time.monotonic() + 10
     while not virtual.channels.get(channel) and time.monotonic() < deadline:  # the listener's bus is up
@@ -291,11 +292,14 @@ def test_candump_lines_are_parsed_as_candump_writes_them(line, check):
     assert check(parse_candump_line(line))
 
 
-@pytest.mark.parametrize("line", ["(0.5) can0 2A0##" + "00" * 8, "(0.5) can0 2A0##1" + "00" * 9, "(0.5) can0 2A0#R9",
-                                  "(0.5) can0 800#00", "(0.5) can0 2A0", "0.5 can0 2A0#00", "(0.5) can0 2A#00",
-                                  "(1e999) can0 2A0#00", "(0.5) can0 40000000#00"])
-def test_malformed_candump_lines_raise_value_error(line):
+@pytest.mark.parametrize("line, why", [
+    ("(0.5) can0 2A0##" + "00" * 8, "not whole bytes"),  # an FD frame without its flags digit
+    ("(0.5) can0 2A0##1" + "00" * 9, "9 data bytes"), ("(0.5) can0 2A0#R9", "DLC must be 0..8"),
+    ("(0.5) can0 800#00", "the ID is not 3"), ("(0.5) can0 2A0", "the ID is not 3"),
+    ("0.5 can0 2A0#00", "in parentheses"), ("(0.5) can0 2A#00", "the ID is not 3"),
+    ("(1e999) can0 2A0#00", "not a finite time"), ("(0.5) can0 40000000#00", "above 1FFFFFFF")])
+def test_malformed_candump_lines_raise_value_error(line, why):
     from vehicle_nlos.can.listen import parse_candump_line
 
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match=why):
         parse_candump_line(line)

@@ -314,14 +314,17 @@ def test_parked_empty_drive_stays_within_noise():
 
 @pytest.mark.parametrize("name", ["parked_approach", "parked_approach_lossless"])
 def test_parked_approach_bearing_tracks_the_truth_and_the_person_is_seen(name):
-    """Where the strongest target's SNR exceeds 5 its bearing is within 5 deg of the truth; and the
-    person (dark clothing) is in the profile before emerging: over the last 0.5 s the z-scores within
-    6 deg of the true bearing average below -0.6 (measured -1.1 H.264, -1.5 lossless; the mean of 15
-    correlated frames has a null std of ~0.2), the empty drive at the same bearings within +-0.4.
+    """The person (dark clothing) is in the profile before emerging, at their bearing: over the last second
+    the single frame's deepest dip lies within 7 deg of the true bearing at the median frame (measured 4.1
+    H.264, 3.2 lossless; the empty drive's dips at those frames 10.2 and 16.5, the bearings reversed 20 and
+    15); over the last 0.5 s the z-scores within 6 deg of the true bearing average below -0.6 (measured -1.1
+    H.264, -1.5 lossless; the mean of 15 correlated frames has a null std of ~0.2), the empty drive at the
+    same bearings within +-0.4.
 
-    One frame of these 640x360 drives rarely reaches SNR 5 -- a person 2 m out is 0.3-0.6 levels/rad
-    spread over 5-10 bins against a per-bin std of ~0.35 -- which is why the detector integrates over
-    time; the second check is what a single-frame profile must already carry.
+    One frame of these 640x360 drives never reaches SNR 5 while the person is hidden (at most 3.6 and 4.9
+    here; this test once checked the bearing only where it did, which was never) -- a person 2 m out is
+    0.3-0.6 levels/rad spread over 5-10 bins against a per-bin std of ~0.35 -- which is why the detector
+    integrates over time; these checks are what a single-frame profile must already carry.
     """
     if not (SIM_DATA / name).is_dir():
         pytest.skip(f"sim_data/{name} is not rendered in this checkout")
@@ -330,20 +333,19 @@ def test_parked_approach_bearing_tracks_the_truth_and_the_person_is_seen(name):
     empty = dict(empty)
     person = truth.people[0]
     rows, t_emerge = person["rows"], person["t_emerge"]
-    strong, near_truth, near_empty = [], [], []
+    dip_error, near_truth, near_empty = [], [], []
     for k, p in profiles:
         row = rows[k]
         if row["los"] or not 0.0 <= row["bearing"] <= 90.0:
             continue  # in the open, or not behind this corner: no hidden bearing to find
         z = p.x / p.std
-        j = int(np.argmax(np.abs(z)))
-        if abs(z[j]) > 5.0:
-            strong.append((row["t"], row["bearing"], p.bearings_deg[j], z[j]))
+        if t_emerge - 1.0 <= row["t"] < t_emerge:
+            dip_error.append(abs(p.bearings_deg[int(np.argmin(z))] - row["bearing"]))
         if t_emerge - 0.5 <= row["t"] < t_emerge and k in empty:
             near = np.abs(p.bearings_deg - row["bearing"]) <= 6.0
             near_truth.append(z[near].mean())
             near_empty.append((empty[k].x / empty[k].std)[near].mean())
-    assert all(abs(b_est - b_true) <= 5.0 for _, b_true, b_est, _ in strong), strong
+    assert len(dip_error) >= 20 and np.median(dip_error) < 7.0, dip_error
     assert len(near_truth) >= 10
     assert np.mean(near_truth) < -0.6, near_truth
     assert abs(np.mean(near_empty)) < 0.4, near_empty

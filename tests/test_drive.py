@@ -167,7 +167,7 @@ def test_truth_loads_per_frame_homography(tmp_path: Path) -> None:
     np.testing.assert_array_equal(truth.homography(1), np.array(H))
     assert truth.homography(2) is None  # a list shorter than the drive: none there (an IndexError before)
     path.write_text('{"fps": 30.0}')
-    with pytest.raises(DriveFormatError, match="truth"):
+    with pytest.raises(DriveFormatError, match="missing required key"):  # ("truth" matched the file's name)
         drive.load_truth(path)
 
 
@@ -229,5 +229,7 @@ def test_truth_accepts_what_the_spec_allows(tmp_path: Path) -> None:
     path.write_text(json.dumps(doc))
     truth = drive.load_truth(path)
     assert truth.frames == 3 and truth.camera is None and truth.people[0]["t_emerge"] is None
-    for committed in sorted(Path("sim_data").glob("*/truth.json")):
-        assert drive.load_truth(committed).frames > 0
+    committed = sorted((Path(__file__).resolve().parents[1] / "sim_data").glob("*/truth.json"))
+    assert committed  # (the folder was found from the working directory: elsewhere, nothing was checked)
+    for path in committed:
+        assert drive.load_truth(path).frames > 0

@@ -130,7 +130,9 @@ def test_the_replay_refuses_a_truth_of_another_drive_before_it_runs(tmp_path: Pa
 
 
 def test_the_committed_sim_drives_are_consistent_with_their_truth() -> None:
-    for path in sorted(SIM.glob("*/drive.yaml")):
+    drives = sorted(SIM.glob("*/drive.yaml"))
+    assert drives, f"no committed drives in {SIM}"
+    for path in drives:
         d = drive_format.load(path)
         truth = drive_format.load_truth(d.truth_path, drive=d)
         assert truth.frames == drive_format.frame_count(d) and truth.fps == d.fps

@@ -49,22 +49,24 @@ def _running_graph() -> tuple[subprocess.Popen, queue.Queue, list[str]]:
 
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
-def test_launched_graph_stops_within_a_second_on_signal(sig):
+def test_launched_graph_stops_cleanly_on_signal(sig):
+    """The graph's camera is endless: only the signal ends it. The bound is for a process that does not
+    stop (it takes well under a second); a loaded machine may take seconds to tear an interpreter down."""
     proc, lines, seen = _running_graph()
     try:
         assert "running 3 nodes (threaded" in "".join(seen)
         t0 = time.monotonic()
         proc.send_signal(sig)
-        rc = proc.wait(timeout=5)
+        rc = proc.wait(timeout=30)
         elapsed = time.monotonic() - t0
     finally:
         proc.kill()
     stdout = proc.stdout.read()
-    while (line := lines.get(timeout=5)) is not None:
+    while (line := lines.get(timeout=30)) is not None:
         seen.append(line)
     stderr = "".join(seen)
     assert rc == 0, stderr
-    assert elapsed < 1.0, elapsed
+    assert elapsed < 10.0, elapsed
     assert f"{sig.name}: shutting down" in stderr and "Traceback" not in stderr
     assert "/camera/image_raw" in stdout and "/reporter" in stdout  # final statistics table
 
@@ -77,10 +79,10 @@ def test_a_second_ctrl_c_while_stopping_does_not_abort_the_shutdown():
         for _ in range(3):
             proc.send_signal(signal.SIGINT)
             time.sleep(0.003)
-        rc = proc.wait(timeout=10)
+        rc = proc.wait(timeout=30)
     finally:
         proc.kill()
-    while (line := lines.get(timeout=5)) is not None:
+    while (line := lines.get(timeout=30)) is not None:
         seen.append(line)
     stderr = "".join(seen)
     assert rc == 0 and "Traceback" not in stderr and "terminate called" not in stderr, stderr

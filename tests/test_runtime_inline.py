@@ -135,10 +135,23 @@ class Fragile(Node):
         self.pub.publish(CanStatus(stamp=msg.stamp, seq=msg.seq))
 
 
+class _UntilRespawned(FakeCamera):
+    """The FakeCamera, endless until the Fragile node has been re-created, then 20 frames more: the new
+    incarnation gets frames however late a busy machine starts the chain (60 frames at 200 fps were once
+    all gone before the chain's first three had reached it, and the respawn had nothing left to show)."""
+
+    def poll(self) -> bool:
+        if Fragile.starts >= 2:
+            self.after = getattr(self, "after", 0) + 1
+            if self.after > 20:
+                return False
+        return super().poll()
+
+
 def test_a_node_failing_inline_is_respawned_by_its_own_thread(caplog):
     Fragile.starts = 0
     ex = ThreadedExecutor(shutdown_timeout_s=2.0)
-    ex.add_node(FakeCamera("camera", params={"frames": 60, "fps": 200.0, "realtime": True}))
+    cam = ex.add_node(_UntilRespawned("camera", params={"frames": 0, "fps": 200.0, "realtime": True}))
     ex.add_node(Smoother("smoother"))
     stage = ex.add_node(Stage("stage"))
     ex.add_node(Fragile("fragile"), respawn=True, respawn_delay=0.05)
@@ -147,7 +160,8 @@ def test_a_node_failing_inline_is_respawned_by_its_own_thread(caplog):
     ex.run(until_sources_done=True, handle_signals=False, duration_s=30)
     assert "exception in on_detection" in caplog.text and "respawned" in caplog.text
     assert Fragile.starts >= 2 and ex.monitor.node_stats("/fragile").respawns >= 1
-    assert stage.seqs[-1] == 59 and out and out[-1] > stage.seqs[2]  # the chain went on after the failure
+    # until_sources_done waited for the last frame's chain, which went on after the failure
+    assert stage.seqs[-1] == cam.seq - 1 and out and out[-1] > stage.seqs[2]
     assert np.all(np.diff(out) > 0)
 
 

@@ -62,9 +62,9 @@ def test_reading_an_undeclared_parameter_is_an_error():
 
 
 def test_param_declaration_errors():
-    with pytest.raises(TypeError):
+    with pytest.raises(TypeError, match="needs an explicit type"):
         Param(None, "needs a type")
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="got 5"):
         Param(5, "default outside its range", min=10)
     assert Param(None, "optional path", type=str).coerce(None) is None
     assert Param((1, 2), "tuple default is a list").type is list

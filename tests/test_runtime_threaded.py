@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 
@@ -10,18 +11,43 @@ from graph_nodes import Crasher, FakeCamera, Reporter, SlowConsumer, Smoother
 from vehicle_nlos.runtime import ThreadedExecutor
 
 
+class _GatedCamera(FakeCamera):
+    """The FakeCamera, setting ``done`` once it has published its last frame."""
+
+    done = threading.Event()
+
+    def poll(self) -> bool:
+        more = super().poll()
+        if more is False:
+            _GatedCamera.done.set()
+        return more
+
+
+class _StuckConsumer(SlowConsumer):
+    """Stuck in its first callback until the camera has published every frame (at most 30 s)."""
+
+    camera_finished_meanwhile: bool | None = None
+
+    def on_image(self, msg) -> None:
+        first = not self.seqs
+        super().on_image(msg)
+        if first:
+            _StuckConsumer.camera_finished_meanwhile = _GatedCamera.done.wait(30.0)
+
+
 def test_slow_subscriber_drops_old_frames_and_never_blocks_the_camera():
+    """Ordering, not timing: the consumer sits in its first callback until the camera has published all
+    60 frames, which a camera that waited for its subscriber could never do (the wait would time out)."""
+    _GatedCamera.done.clear()
+    _StuckConsumer.camera_finished_meanwhile = None
     ex = ThreadedExecutor()
-    cam = ex.add_node(FakeCamera("camera", params={"frames": 60, "fps": 100.0, "realtime": True}))
-    slow = ex.add_node(SlowConsumer("slow", params={"delay_s": 0.05}))
-    t0 = time.monotonic()
-    ex.run(until_sources_done=True, handle_signals=False)
-    camera_s = cam.finished_at - t0
-    # blocked by the consumer it would need 60 x 50 ms = 3 s; paced at 100 Hz it needs 0.6 s
-    assert camera_s < 1.5, camera_s
-    assert sum(cam.publish_s) < 0.3  # 60 publishes; waiting for the consumer would take 60 x 50 ms
-    assert len(slow.seqs) < 30  # it could not keep up ...
-    assert slow.seqs == sorted(set(slow.seqs)) and slow.seqs[-1] == 59  # ... so it saw newer frames, last one too
+    cam = ex.add_node(_GatedCamera("camera", params={"frames": 60, "fps": 100.0, "realtime": True}))
+    slow = ex.add_node(_StuckConsumer("slow", params={"delay_s": 0.05}))
+    ex.run(until_sources_done=True, handle_signals=False, duration_s=60)
+    assert _StuckConsumer.camera_finished_meanwhile is True  # the camera went on while its subscriber was busy
+    assert cam.finished_at is not None and cam.seq == 60
+    # keep-last: after its first frame the consumer got only the newest one, the last
+    assert len(slow.seqs) <= 2 and slow.seqs == sorted(set(slow.seqs)) and slow.seqs[-1] == 59
     stats = ex.topic_stats("/camera/image_raw")
     assert stats.count == 60 and stats.dropped == 60 - len(slow.seqs)
     assert ex.monitor.node_stats("/slow").mean_s >= 0.045  # processing time is measured per node
@@ -33,14 +59,24 @@ def test_timers_run_on_the_live_clock_and_stats_are_printable():
     ex.add_node(Smoother("smoother"))
     ex.add_node(Reporter("reporter", params={"period_s": 0.05}))
     statuses = []
-    ex.subscribe("/nlos/can_status", statuses.append)
+    enough = threading.Event()
+
+    def on_status(msg) -> None:
+        statuses.append(msg)
+        if len(statuses) >= 6:
+            enough.set()
+
+    ex.subscribe("/nlos/can_status", on_status)
+    stopper = threading.Thread(target=lambda: (enough.wait(60.0), ex.shutdown()))
     t0 = time.monotonic()
-    ex.run(duration_s=0.6, handle_signals=False)
-    elapsed = time.monotonic() - t0  # 0.6 s plus starting and stopping the threads (longer on a busy machine)
-    # 20 Hz from the timer's creation: at most one call per period (a late timer skips, never bursts),
-    # and at least half of them on a shared machine
-    assert 5 <= len(statuses) <= elapsed / 0.05 + 1, (len(statuses), elapsed)
-    assert abs(statuses[-1].stamp - time.monotonic()) < 1.0  # live: now() is the monotonic clock
+    stopper.start()
+    ex.run(handle_signals=False)  # until the stopper has seen six statuses (or a minute has passed)
+    elapsed = time.monotonic() - t0
+    stopper.join()
+    assert enough.is_set(), len(statuses)
+    # 20 Hz from the timer's creation: at most one call per period (a late timer skips, never bursts)
+    assert len(statuses) <= elapsed / 0.05 + 1, (len(statuses), elapsed)
+    assert t0 <= statuses[-1].stamp <= time.monotonic()  # live: now() is the monotonic clock, not drive time
     report = ex.report()
     assert "/camera/image_raw" in report and "/smoother" in report and "/reporter" in report
 
@@ -68,8 +104,12 @@ def test_a_node_that_keeps_raising_respawns_ever_more_slowly(caplog):
     ex = ThreadedExecutor()
     ex.add_node(FakeCamera("camera", params={"frames": 400, "fps": 200.0, "realtime": True}))  # 2 s
     ex.add_node(Crasher("crasher", params={"crash_at": 1}), respawn=True, respawn_delay=0.0)
+    t0 = time.monotonic()
     ex.run(until_sources_done=True, handle_signals=False)
-    assert 3 <= Crasher.starts <= 7, Crasher.starts
+    elapsed = time.monotonic() - t0  # the camera's 2 s and the respawn still waited for (longer on a busy machine)
+    # respawn k (k >= 2) comes after waits of 0.1 (2^(k-1) - 1) s in all: within the run, at most
+    # 1 + log2(elapsed / 0.1 + 1) respawns (without the back-off: hundreds)
+    assert 3 <= Crasher.starts <= 2 + math.log2(elapsed / 0.1 + 1), (Crasher.starts, elapsed)
     assert "failed again" in caplog.text
 
 
@@ -90,12 +130,14 @@ def test_a_node_that_raises_without_respawn_stops_and_the_rest_goes_on(caplog):
 
 
 def test_shutdown_is_prompt_and_stops_every_node():
-    ex = ThreadedExecutor()
+    """An endless camera and a consumer mid-callback: shutdown() ends the run and every node thread. The
+    join may wait long (a busy machine); the bound is for a shutdown that does not happen, not a speed."""
+    ex = ThreadedExecutor(shutdown_timeout_s=10.0)
     cam = ex.add_node(FakeCamera("camera", params={"frames": 0, "fps": 30.0, "realtime": True}))
     ex.add_node(SlowConsumer("slow", params={"delay_s": 0.2}))
     asked = []
     threading.Timer(0.3, lambda: (asked.append(time.monotonic()), ex.shutdown())).start()
     ex.run(handle_signals=False)
-    assert time.monotonic() - asked[0] < 1.0
+    assert time.monotonic() - asked[0] < 5.0
     assert cam.stopped
     assert not any(t.name.startswith("node/") for t in threading.enumerate())

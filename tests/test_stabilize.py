@@ -564,6 +564,7 @@ def test_node_samples_through_a_ground_raster_alike_in_the_tracker_process_and_h
             ex.publish("camera/image_raw", msgs.Image(stamp=k / FPS, seq=k, image=f, encoding="mono8"))
         ex.stop()
         assert isinstance(node.sampler, GroundRaster) and all(p.valid and p.mask.any() for p in seen)
+        assert [p.seq for p in seen] == list(range(8))  # (an empty run compared nothing below)
         runs.append(seen)
     for a, b in zip(*runs):
         assert np.array_equal(a.values, b.values) and np.array_equal(a.counts, b.counts) and a.n_pixels == b.n_pixels
