@@ -295,7 +295,10 @@ def test_ctrl_c_keeps_what_was_replayed(tmp_path: Path) -> None:
     master, slave = pty.openpty()
     proc = subprocess.Popen([sys.executable, "-X", "faulthandler", "-m", "vehicle_nlos.cli", "replay", str(DRIVE),
                              "--out", str(out), "--can-log", str(tmp_path / "can.log"), "--realtime"],
-                            stdout=subprocess.PIPE, stderr=slave, text=True, start_new_session=True)
+                            stdout=subprocess.PIPE, stderr=slave, text=True, start_new_session=True,
+                            # a shell's background job starts with SIGINT ignored, and Python then installs no
+                            # KeyboardInterrupt: the child gets SIGINT as a terminal's foreground job has it
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     os.close(slave)
     err = bytearray()
 
