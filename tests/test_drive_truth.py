@@ -7,6 +7,7 @@ the drive's: the benches scored against it and the replay drew it, silently.
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -136,3 +137,21 @@ def test_the_committed_sim_drives_are_consistent_with_their_truth() -> None:
         d = drive_format.load(path)
         truth = drive_format.load_truth(d.truth_path, drive=d)
         assert truth.frames == drive_format.frame_count(d) and truth.fps == d.fps
+
+
+@pytest.mark.parametrize("where, key", [("rows", "people[0].rows[3].t"), ("camera", "camera[3].t")])
+def test_rows_out_of_step_with_their_frames_are_refused(tmp_path: Path, where: str, key: str) -> None:
+    """Entry k is frame k: a row whose ``t`` is another frame's (rows of another frame rate, a list that skips a
+    frame) is refused naming it; spacetime drew rows at their own ``t`` and the scoring took them by index."""
+    doc = truth_doc()
+    entries = doc["people"][0]["rows"] if where == "rows" else doc["camera"]
+    for k in range(3, N):
+        entries[k]["t"] = (k + 1) / FPS  # frame 3 skipped
+    (tmp_path / "truth.json").write_text(json.dumps(doc))
+    with pytest.raises(DriveFormatError, match=rf"truth\.json, key '{re.escape(key)}'.*0\.1 s: entry 3 is frame 3"):
+        drive_format.load_truth(tmp_path / "truth.json")
+    entries[3]["t"] = 3 / FPS + 0.4 / FPS  # within half a frame: the same frame
+    for k in range(4, N):
+        entries[k]["t"] = k / FPS
+    (tmp_path / "truth.json").write_text(json.dumps(doc))
+    assert drive_format.load_truth(tmp_path / "truth.json").frames == N

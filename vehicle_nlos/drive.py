@@ -248,6 +248,20 @@ def _check_person(person: dict[str, Any], path: Path, key: str) -> None:
                                    expected="true or false")
 
 
+def _check_times(entries: list[dict[str, Any]], fps: float, path: Path, key: str) -> None:
+    """Entry k is frame k: its ``t`` (where it has one) within half a frame of k / fps. `spacetime` draws a
+    row at its own ``t`` while the scoring takes the row at ``floor(t * fps)``: rows out of step (another
+    frame rate's, a list that skips frames) were drawn at one time and scored at another."""
+    if not entries or any("t" not in e for e in entries):
+        return
+    t = np.array([e["t"] for e in entries], dtype=np.float64)
+    off = np.flatnonzero(np.abs(t - np.arange(t.size) / fps) > 0.5 / fps)
+    if off.size:
+        k = int(off[0])
+        raise DriveFormatError(f"t {t[k]:g} s", file=path, key=f"{key}[{k}].t",
+                               expected=f"{k / fps:g} s: entry {k} is frame {k} at {fps:g} frames/s")
+
+
 def _check_count(entries: list, frames: int, path: Path, key: str, what: str) -> None:
     """One entry per frame, as the spec says: the scoring reads a person's bearing at frame
     ``floor(t * fps)``, so a short list would score against its last row."""
@@ -330,4 +344,7 @@ def load_truth(path: str | Path, drive: Drive | None = None) -> Truth:
         drive = load(beside)
     if drive is not None:
         check_truth(truth, drive, path)
+    for i, person in enumerate(people):  # after the drive's check: rows of another frame rate say that first
+        _check_times(person["rows"], truth.fps, path, f"people[{i}].rows")
+    _check_times(camera or [], truth.fps, path, "camera")
     return truth
