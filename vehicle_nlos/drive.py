@@ -290,22 +290,23 @@ def frame_count(drive: Drive) -> int | None:
     return n if n > 0 else None
 
 
-def check_truth(truth: Truth, drive: Drive, path: str | Path) -> None:
+def check_truth(truth: Truth, drive: Drive, path: str | Path, video_frames: int | None = None) -> None:
     """``truth`` (read from ``path``) is of ``drive``: the same frame rate, and one row (and homography) for
     each frame of its video. The scoring reads a person's row at ``floor(t * fps)`` of the truth's fps for alerts
     stamped at the drive's, and the replay draws the rows over the drive's frames: a truth.json of 15 fps beside a
     30 fps drive, or of another length, scored and drew wrong, silently. A bag without an fps, or a video whose
-    container does not count its frames, is not checked for what it does not say."""
+    container does not count its frames, is not checked for what it does not say. ``video_frames``: the
+    drive's `frame_count`, if the caller has it (else it is counted here)."""
     if drive.fps is not None and not math.isclose(truth.fps, drive.fps, rel_tol=1e-6):
         raise DriveFormatError(f"fps {truth.fps:g}", file=path, key="fps",
                                expected=f"{drive.fps:g} frames/s, as its drive {drive.path} says")
-    n = frame_count(drive)
+    n = video_frames if video_frames is not None else frame_count(drive)
     if n is not None and truth.frames != n:
         raise DriveFormatError(f"{truth.frames} frames", file=path, key="frames",
                                expected=f"{n} frames, one row per frame of its drive's video {drive.video}")
 
 
-def load_truth(path: str | Path, drive: Drive | None = None) -> Truth:
+def load_truth(path: str | Path, drive: Drive | None = None, video_frames: int | None = None) -> Truth:
     """Read and validate a truth.json (shared/spec/drive-format.md): everything the scoring and
     the space-time plot read is checked here, so a malformed file is one error naming the key,
     not a traceback (or a wrong score) later.
@@ -343,7 +344,7 @@ def load_truth(path: str | Path, drive: Drive | None = None) -> Truth:
     if drive is None and beside.is_file():
         drive = load(beside)
     if drive is not None:
-        check_truth(truth, drive, path)
+        check_truth(truth, drive, path, video_frames)
     for i, person in enumerate(people):  # after the drive's check: rows of another frame rate say that first
         _check_times(person["rows"], truth.fps, path, f"people[{i}].rows")
     _check_times(camera or [], truth.fps, path, "camera")

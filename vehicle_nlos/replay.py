@@ -145,15 +145,16 @@ def replay(drive_path: str | Path, *, can_log: str | Path | None = None, out: st
     if can_log and Path(can_log).suffix != ".log":
         raise ConfigError("the CAN log must be a candump -L file", file=can_log, key="--can-log",
                           expected="a path ending in .log")
-    known = drive_format.frame_count(d) if start or progress else None  # opens the video: once
+    out_dir = Path(out) if out else None
+    with_truth = out_dir is not None and d.truth_path.exists()  # drawn at the end, held against the drive first
+    known = drive_format.frame_count(d) if start or progress or with_truth else None  # opens the video: once
     if start and known is not None and d.fps and start >= known / d.fps:  # before anything is opened or written
         raise ConfigError(f"no frame to replay from {start} s on", file=d.path, key="start",
                           expected=f"a start within the drive ({known} frames)")
-    out_dir = Path(out) if out else None
     truth = None
     if out_dir:
-        if d.truth_path.exists():  # drawn at the end: a malformed one is refused before the replay, not after
-            truth = drive_format.load_truth(d.truth_path, drive=d)
+        if with_truth:  # a malformed one is refused before the replay, not after
+            truth = drive_format.load_truth(d.truth_path, drive=d, video_frames=known)
         try:
             out_dir.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
@@ -166,8 +167,7 @@ def replay(drive_path: str | Path, *, can_log: str | Path | None = None, out: st
             raise ConfigError(f"cannot write the {'CAN log' if log else 'recording'}: it is a folder", file=final,
                               key="--can-log" if log else "out", expected="a file path")
         staged[final] = partial_path(final)
-    can_part = next((part for final, part in staged.items() if final.suffix == ".log"), None)
-    args = {"drive": str(d.path), "can_log": str(can_part) if can_part else ""}
+    args = {"drive": str(d.path), "can_log": str(staged[Path(can_log).resolve()]) if can_log else ""}
     overrides = [f"camera_ingest.start_s:={start}"] if start else []
     if duration is not None:
         overrides.append(f"camera_ingest.duration_s:={duration}")
