@@ -61,7 +61,7 @@ from throughput import cache_dir
 
 from vehicle_nlos import evaluate
 from vehicle_nlos.detect import Detector, DetectorConfig
-from vehicle_nlos.drive import load_truth
+from vehicle_nlos.drive import Truth, load_truth
 from vehicle_nlos.msgs import BearingProfile, Detection
 from vehicle_nlos.runtime import load_param_file
 
@@ -95,7 +95,8 @@ def _drive_key(path: Path) -> str:
 @dataclass
 class Replayed:
     name: str
-    truth_path: Path
+    truth: Truth  # read once: each setting is scored against it
+    expect: str | None  # truth.json's "expect" (approach / negative)
     profiles: list[BearingProfile]
     detections: list[Detection]  # what the graph decided, for the check of the parameter file's row
 
@@ -112,7 +113,8 @@ def replayed(path: Path, code: str) -> Replayed:
         tmp.write_bytes(pickle.dumps((result.profiles, result.detections)))
         tmp.replace(cache)
     profiles, detections = pickle.loads(cache.read_bytes())
-    return Replayed(path.parent.name, path.parent / "truth.json", profiles, detections)
+    truth_path = path.parent / "truth.json"
+    return Replayed(path.parent.name, load_truth(truth_path), evaluate.load_expect(truth_path), profiles, detections)
 
 
 def parameter_file_config() -> dict:
@@ -140,8 +142,7 @@ def run(drive: Replayed, config: dict) -> list[Detection]:
 def score(drive: Replayed, dets: list[Detection]) -> evaluate.DriveScore:
     alerts = [evaluate.Alert(t=d.stamp, level=d.level, bearing_deg=d.bearing_deg,
                              bearing_rate_dps=d.bearing_rate_dps, confidence_pct=100.0 * d.confidence) for d in dets]
-    truth = load_truth(drive.truth_path)
-    return evaluate.score_drive(alerts, truth, drive.name, evaluate.load_expect(drive.truth_path))
+    return evaluate.score_drive(alerts, drive.truth, drive.name, drive.expect)
 
 
 def summary(scores: list[evaluate.DriveScore]) -> str:

@@ -21,6 +21,7 @@ Usage: python bench/sim_noise.py [DRIVE_DIR ...]
 from __future__ import annotations
 
 import sys
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -45,22 +46,28 @@ class Noise:
     frames: int  # frames of the whole drive
 
 
-def _decode(d: drive_format.Drive) -> np.ndarray:
+def _decode(d: drive_format.Drive) -> Iterator[np.ndarray]:
+    """The drive's frames as float32 grey (the first channel), one at a time."""
     cap = cv2.VideoCapture(str(d.video))
-    imgs = []
-    while True:
-        ok, img = cap.read()
-        if not ok:
-            break
-        imgs.append(img[..., 0].astype(np.float32))
-    cap.release()
-    return np.array(imgs)
+    try:
+        while True:
+            ok, img = cap.read()
+            if not ok:
+                return
+            yield img[..., 0].astype(np.float32)
+    finally:
+        cap.release()
+
+
+def _std_about_mean(values: np.ndarray) -> float:
+    """rms over pixels of each pixel's std about its temporal mean (ddof 1); ``values`` (frames, pixels)."""
+    dev = values - values.mean(axis=0, dtype=np.float64)
+    return float(np.sqrt((dev * dev).mean() * len(values) / (len(values) - 1)))
 
 
 def _about_mean(F: np.ndarray, region: np.ndarray) -> tuple[np.ndarray, float]:
     """Deviations of each pixel from its temporal mean, and their rms over the region (per-pixel std, ddof 1)."""
-    dev = F - F.mean(axis=0, dtype=np.float64)
-    return dev, float(np.sqrt((dev[:, region].astype(np.float64) ** 2).mean() * len(F) / (len(F) - 1)))
+    return F - F.mean(axis=0, dtype=np.float64), _std_about_mean(F[:, region])
 
 
 def _block_ratio(A: np.ndarray, region: np.ndarray, pix: float) -> float:
@@ -75,8 +82,8 @@ def _block_ratio(A: np.ndarray, region: np.ndarray, pix: float) -> float:
 def measure(folder: Path, frames: int = 90) -> Noise:
     d = drive_format.load(folder / "drive.yaml")
     truth = drive_format.load_truth(d.truth_path, drive=d)
-    every = _decode(d)
-    F = every[:frames]
+    decoded = _decode(d)
+    F = np.array([f for _, f in zip(range(frames), decoded)])
     h, w = F.shape[1:]
     u, v = np.meshgrid(np.arange(w), np.arange(h))
     g = np.stack([u, v, np.ones_like(u)], -1) @ truth.homography(0).T
@@ -87,7 +94,9 @@ def measure(folder: Path, frames: int = 90) -> Noise:
     dev, about = _about_mean(F, region)
     local = F - (F[:, region].mean(axis=1) - F[:, region].mean())[:, None, None]
     _, about_local = _about_mean(local, region)
-    _, whole = _about_mean(every, region)
+    # the whole drive: its region's pixels only (a drive's full frames as floats would be ~0.3 GB)
+    every = np.concatenate([F[:, region], np.array([f[region] for f in decoded]).reshape(-1, int(region.sum()))])
+    whole = _std_about_mean(every)
     return Noise(grey=float(F[:, region].mean()), diff=pix, diff_blocks=_block_ratio(diff, region, pix),
                  about_mean=about, about_mean_local=about_local, mean_blocks=_block_ratio(dev, region, about),
                  whole_drive=whole, frames=len(every))
