@@ -9,6 +9,8 @@ what the sources ask of it.
 
 from __future__ import annotations
 
+import logging
+import re
 import threading
 import time
 from types import SimpleNamespace
@@ -79,15 +81,25 @@ def test_v4l2_without_a_device_is_a_clear_error():
 
 
 class FakeV4L2Capture:
-    """Stands in for cv2.VideoCapture on a V4L2 camera: frames at ~500 Hz, controls recorded."""
+    """Stands in for cv2.VideoCapture on a V4L2 camera: frames at ~500 Hz, controls recorded.
 
-    def __init__(self, device, api, *, frames_before_unplug=10**9, refuse=()):
+    Each read's buffer timestamp (``CAP_PROP_POS_MSEC``) is ``stamp(k)`` of the frame's number
+    (default: 1 ms before the read on CLOCK_MONOTONIC, as a uvcvideo camera stamps)."""
+
+    def __init__(self, device, api, *, frames_before_unplug=10**9, refuse=(), stamp=None):
         self.device, self.api = device, api
         self.props: dict[int, float] = {}
         self.refuse = set(refuse)
         self.k = 0
         self.frames_before_unplug = frames_before_unplug
         self.released = False
+        self.stamp = stamp or (lambda k: (time.monotonic() - 0.001) * 1000.0)
+        self.stamps: list[float] = []  # the buffer timestamps given, in s
+
+    def get(self, prop):
+        if prop == cv2.CAP_PROP_POS_MSEC:
+            return self.stamps[-1] * 1000.0 if self.stamps else 0.0
+        return self.props.get(prop, -1.0)
 
     def isOpened(self):
         return True
@@ -103,6 +115,7 @@ class FakeV4L2Capture:
         if self.k >= self.frames_before_unplug:
             return False, None
         img = np.full((H, W, 3), self.k % 256, np.uint8)
+        self.stamps.append(self.stamp(self.k) / 1000.0)
         self.k += 1
         return True, img
 
@@ -143,6 +156,66 @@ def test_v4l2_locks_exposure_and_white_balance_and_newest_frame_wins(tmp_path, c
     assert cap.released
     assert all(b.seq > a.seq for a, b in zip(got, got[1:]))
     assert sum(f.dropped for f in got[1:]) == got[-1].seq - got[0].seq - (len(got) - 1) > 0
+
+
+def test_v4l2_frames_carry_the_drivers_capture_stamps_and_its_drops(tmp_path):
+    """The stamps are the buffers' (capture time), and a gap in them is frames the driver dropped: a camera
+    at 200 Hz whose driver loses every 4th frame gives frame numbers that skip them, so the frames' numbers
+    are the camera's and their drops add up to the gaps."""
+    t0 = time.monotonic()
+    numbers = [k + k // 3 for k in range(10**4)]  # frame 3, 7, 11, ... lost in the driver
+
+    class Lossy(FakeV4L2Capture):
+        def read(self):
+            ok, img = super().read()
+            if ok:
+                img[:] = numbers[self.k - 1] % 256  # the camera's frame number
+            return ok, img
+
+    made = []
+    src = source_class("v4l2")(str(tmp_path / "video0"), fps=200.0, capture_factory=lambda d, a: made.append(
+        Lossy(d, a, stamp=lambda k: (t0 + numbers[k] / 200.0) * 1000.0)) or made[-1])
+    src.open()
+    got = [src.read() for _ in range(6)]
+    src.close()
+    assert all(f is not None and f.valid for f in got)
+    given = made[0].stamps
+    for f in got:
+        assert f.image[0, 0] == f.seq % 256  # the frame number counts the driver's losses
+        assert f.stamp == pytest.approx(t0 + f.seq / 200.0, abs=1e-9) and f.stamp in given
+    assert sum(f.dropped for f in got[1:]) == got[-1].seq - got[0].seq - (len(got) - 1) > 0
+
+
+@pytest.mark.parametrize("clock, why", [
+    ("realtime", r"timestamps are 1\.7e\+09 s ahead of CLOCK_MONOTONIC"),
+    ("none", "gives no buffer timestamps"),
+    ("backwards", "did not increase"),
+])
+def test_a_v4l2_driver_clock_that_is_not_monotonic_falls_back_to_arrival_stamps(clock, why, caplog):
+    """A driver on the wall clock, without stamps, or whose stamps stop increasing: frames are stamped as
+    they arrive (still increasing), said once; the drops it would have counted are not guessed."""
+    from vehicle_nlos.camera.v4l2 import DriverClock
+
+    log = logging.getLogger("test.v4l2")
+    c = DriverClock(30.0, log, "v4l2:/dev/video0")
+    now = 1000.0
+    driver = {"realtime": lambda k: (1.7e9 + k / 30) * 1000, "none": lambda k: 0.0,
+              "backwards": lambda k: (now - 0.01 + (k if k < 3 else 3 - k) / 30) * 1000}[clock]
+    stamps, lost = [], []
+    with caplog.at_level(logging.WARNING, logger="test.v4l2"):
+        for k in range(8):
+            s, n = c.next(driver(k), now + k / 10)  # arrivals 3 periods apart: no drop is counted from them
+            stamps.append(s)
+            lost.append(n)
+    assert all(b > a for a, b in zip(stamps, stamps[1:]))
+    warned = [r.getMessage() for r in caplog.records]
+    assert len(warned) == 1 and re.search(why, warned[0]) and "stamped when they arrive" in warned[0]
+    first_arrival = 0 if clock != "backwards" else 3
+    assert stamps[first_arrival:] == [now + k / 10 for k in range(first_arrival, 8)]
+    if clock == "backwards":  # the driver's stamps while they were good, and their gaps
+        assert stamps[:3] == [pytest.approx(now - 0.01 + k / 30) for k in range(3)] and lost == [0] * 8
+    else:
+        assert lost == [0] * 8
 
 
 def test_v4l2_close_never_releases_the_camera_under_a_read_that_hangs(tmp_path, caplog):

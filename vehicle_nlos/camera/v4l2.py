@@ -11,10 +11,20 @@ by far more. Through OpenCV's V4L2 backend, ``CAP_PROP_AUTO_EXPOSURE`` 1 is
 ``CAP_PROP_EXPOSURE`` is ``exposure_time_absolute`` in units of 100 us. A
 control the camera refuses is logged: the frames still flow, but the log
 says the image is not locked.
+
+Frames are stamped with the driver's buffer timestamp (`DriverClock`), the time the
+frame was captured, not when this process got it: on CLOCK_MONOTONIC, as the
+other live sources and the node's own stamps are, without the USB transfer and
+the grabber thread's scheduling in it, so the detector's time steps are the
+camera's. Its gaps also count the frames the driver dropped (a full buffer
+queue) before the grabber saw them, so the stabiliser's motion prediction
+knows how many frame periods passed.
 """
 
 from __future__ import annotations
 
+import logging
+import math
 import threading
 import time
 from collections.abc import Callable
@@ -27,6 +37,55 @@ from vehicle_nlos.errors import SourceError
 
 V4L2_EXPOSURE_MANUAL = 1
 V4L2_EXPOSURE_APERTURE_PRIORITY = 3
+MAX_STAMP_AGE_S = 0.5  # a first driver stamp further than this from CLOCK_MONOTONIC now is on another clock
+
+
+class DriverClock:
+    """Stamps and driver-side drops of a V4L2 camera's frames from its buffers' timestamps.
+
+    OpenCV gives a buffer's ``v4l2_buffer.timestamp`` as ``CAP_PROP_POS_MSEC`` (0 before the
+    first frame). Drivers stamp on CLOCK_MONOTONIC (``V4L2_BUF_FLAG_TIMESTAMP_MONOTONIC``;
+    uvcvideo by default), the clock of ``time.monotonic()``; one that does not (uvcvideo's
+    ``clock=realtime`` option, a driver without stamps) is told by the first frame's distance
+    from now, and then, as when a later stamp does not increase, frames are stamped on
+    arrival, said once in the log. A gap of more than 3/4 of a period beyond one frame is a
+    frame the driver dropped (the same tolerance as the files' `base.NominalClock`).
+    """
+
+    def __init__(self, fps: float, log: logging.Logger, name: str) -> None:
+        self.fps = fps if fps > 0 and math.isfinite(fps) else 0.0
+        self.log, self.name = log, name
+        self.driver: bool | None = None  # None until the first frame decides
+        self.last: float | None = None
+
+    def next(self, driver_ms: float, arrival: float) -> tuple[float, int]:
+        """``(stamp, frames the driver dropped just before this one)`` of a frame read at ``arrival``
+        (monotonic s) whose buffer timestamp OpenCV gave as ``driver_ms``."""
+        t = driver_ms / 1000.0
+        if self.driver is not False:
+            why = self._unusable(t, arrival)
+            if why:
+                self.log.warning("%s: %s; frames are stamped when they arrive", self.name, why)
+                self.driver = False
+            else:
+                self.driver = True
+        if not self.driver:
+            t = arrival if self.last is None else max(arrival, self.last + 1e-6)
+            self.last = t
+            return t, 0
+        lost = 0 if self.last is None or not self.fps else max(math.floor((t - self.last) * self.fps + 0.25) - 1, 0)
+        self.last = t
+        return t, lost
+
+    def _unusable(self, t: float, arrival: float) -> str:
+        if not t > 0:
+            return "the driver gives no buffer timestamps"
+        if self.last is None and abs(arrival - t) > MAX_STAMP_AGE_S:
+            return (f"the driver's buffer timestamps are {abs(t - arrival):.3g} s "
+                    f"{'ahead of' if t > arrival else 'behind'} CLOCK_MONOTONIC (another clock)")
+        if self.last is not None and t <= self.last:
+            return f"a buffer timestamp did not increase ({t:.6f} s after {self.last:.6f} s)"
+        return ""
 
 
 class V4L2Source(Source):
@@ -113,8 +172,9 @@ class V4L2Source(Source):
                 cap.release()
 
     def _grab(self, cap: cv2.VideoCapture) -> None:
-        seq = 0
+        seq = -1
         failures = 0
+        clock = DriverClock(cap.get(cv2.CAP_PROP_FPS) or self.fps, self.log, self.describe())
         while not self._stop.is_set():
             try:
                 ok, img = cap.read()
@@ -127,8 +187,9 @@ class V4L2Source(Source):
                     return
                 continue
             failures = 0
-            self._slot.put(Frame(img, time.monotonic(), seq))
-            seq += 1
+            stamp, lost = clock.next(cap.get(cv2.CAP_PROP_POS_MSEC), time.monotonic())
+            seq += 1 + lost
+            self._slot.put(Frame(img, stamp, seq, lost))
 
     def _read(self) -> Frame | None:
         frame = self._slot.take(self.timeout_s)  # raises DeviceLost when the grabber gave up
