@@ -86,8 +86,9 @@ per-frame spread across bins, as the detector measures, catches that).
 noise, so `msgs.BearingProfile.std` carries it.
 
 sigma. A person in the sim 1.5-3 m from the corner changes the floor by
-0.1-0.27 grey levels over 10-20 deg of bearing: x of only 0.3-0.6 levels/rad
-spread over 5-10 bins, and farther people are fainter as well as narrower.
+0.1-0.27 grey levels over 10-20 deg of bearing: x of only 0.3-1.5 levels/rad
+(0.6-0.8 for a near, wide one or a far, narrow one: farther people are fainter
+as well as narrower) spread over 5-10 bins.
 The per-bin SNR of such a target comes from pooling bins, which is what the
 prior does: at 47k pixels and 1.5 levels of noise, std per bin is 0.71 at
 sigma = 2.5, 0.35 at sigma = 1 and 0.21 at sigma = 0.5 levels/rad. The price

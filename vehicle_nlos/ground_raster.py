@@ -45,10 +45,18 @@ one bilinear sample, whose noise variance is (2/3)^2 of a pixel's on average
 over where it falls (``TEXEL_MAX_PIXELS`` = 2.25). So a texel is worth the
 pixels it covers, ``texel_m^2`` over the pixel's ground footprint there
 (``|det H| / w^3``), at most 2.25, and a cell's count is that sum over its texels,
-rounded, but at least 1 for a cell with a texel in view: however small the
-cell, its value carries at least one pixel's noise. Neighbouring sub-pixel
-cells that share a pixel are then counted as independent; the inference's noise
-per group of psi bins (`cornercam`, measured on the data) absorbs that.
+rounded, but at least 1 for a cell with a texel in view. A cell smaller than
+a pixel holds bilinear samples of the same few pixels: its value's noise
+variance is about a third of a pixel's (0.34 measured), not more, but its
+neighbours share those pixels, so a larger weight would count them again.
+Neighbouring sub-pixel cells are still counted as independent; the inference's
+noise per group of psi bins (`cornercam`, measured on the data) absorbs that.
+The one figure it does not absorb is the reported per-pixel noise (`cornercam`'s
+``lambda``, NOISE on NLOS_STATUS), a median over cells of the weight times the
+squared residual: where most cells are sub-pixel (95% of a parked 640x360
+view's) it comes out ~0.5-0.6 of the camera's (parked_approach_lossless 0.94
+grey against 1.89 in sim_data/README), and restricting it to cells of 2 or
+more pixels leaves too few cells at 640x360 (none on moving_empty).
 ``n_pixels`` stays the image pixels the texels in view cover (uncapped), which
 the background and the inference report and test against ``min_pixels``, so a
 far, coarse view is not made available by its many sub-pixel cells (a moving
