@@ -218,6 +218,24 @@ def test_a_v4l2_driver_clock_that_is_not_monotonic_falls_back_to_arrival_stamps(
         assert lost == [0] * 8
 
 
+def test_a_v4l2_grab_thread_that_fails_loses_the_camera_instead_of_going_silent(tmp_path, caplog):
+    """An error the grab loop does not expect ends its thread: the reader is told the camera is lost (the node
+    then reconnects with its back-off), not left timing out on a slot nobody fills."""
+    class Broken(FakeV4L2Capture):
+        def get(self, prop):
+            if self.k >= 3:
+                raise RuntimeError("driver went away mid-ioctl")
+            return super().get(prop)
+
+    src = source_class("v4l2")(str(tmp_path / "video0"), capture_factory=lambda d, a: Broken(d, a), timeout_s=2.0)
+    src.open()
+    with pytest.raises(DeviceLost, match=r"grab thread failed .*driver went away"):
+        for _ in range(10):
+            src.read()
+    src.close()
+    assert "the grab thread failed" in caplog.text
+
+
 def test_v4l2_close_never_releases_the_camera_under_a_read_that_hangs(tmp_path, caplog):
     """A hung device: close() gives up waiting for the grab thread's read, and the thread releases the
     capture when that read returns (releasing it under the read could crash OpenCV)."""

@@ -168,6 +168,9 @@ class UnpluggableCamera:
     def set(self, prop, value):
         return True
 
+    def get(self, prop):  # the buffer timestamp of the last frame read, as a V4L2 camera's (CLOCK_MONOTONIC)
+        return time.monotonic() * 1000.0 if prop == cv2.CAP_PROP_POS_MSEC else -1.0
+
     def read(self):
         time.sleep(0.005)
         if self.n == 1 and self.k >= self.unplug_after:

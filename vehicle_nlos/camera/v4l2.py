@@ -167,6 +167,9 @@ class V4L2Source(Source):
         assert cap is not None
         try:
             self._grab(cap)
+        except Exception as exc:  # the reader must not wait for a thread that is gone: the camera is lost
+            self.log.exception("%s: the grab thread failed", self.describe())
+            self._slot.close(f"{self.describe()}: the grab thread failed ({exc!r})")
         finally:
             if self._stop.is_set() and self._cap is None:  # closed while this thread was reading: release here
                 cap.release()
