@@ -65,7 +65,7 @@ class Background(Node):
         faults = Fault.NONE if r.valid else Fault.BACKGROUND_RESET if self.rewarming else Fault.STARTUP
         self.pub.publish(Residual(stamp=msg.stamp, seq=msg.seq, valid=r.valid, values=r.values, mask=r.mask,
                                   quality=msg.quality, n_pixels=r.n_pixels, reset=r.reset, counts=r.counts,
-                                  faults=faults))
+                                  noise_gain=msg.noise_gain, faults=faults))
 
 
 NODE = Background

@@ -49,7 +49,7 @@ class CornerInference(Node):
         dt = 1 / 30 if self.last_stamp is None else msg.stamp - self.last_stamp
         self.last_stamp = msg.stamp
         if msg.valid:
-            p = self.logic.update(msg.values, msg.mask, msg.counts, dt, msg.counted_pixels)
+            p = self.logic.update(msg.values, msg.mask, msg.counts, dt, msg.counted_pixels, msg.noise_gain)
         else:
             p = self.logic.invalid(msg.n_pixels, "invalid residual")
         if not p.valid:

@@ -182,3 +182,43 @@ def test_a_region_out_of_view_is_all_masked_and_bad_settings_are_refused():
         raster.adopt(g.GroundSampler(REGION, SHAPE, H0).compute_maps(H0))
     with pytest.raises(GeometryError, match="do not fit"):
         raster.adopt(GroundRaster(REGION, SHAPE, H0, psi_bins=90).compute_maps(H0))
+
+
+@pytest.mark.parametrize("sampler", ["texels", "pixels"])
+def test_the_reported_per_pixel_noise_is_the_pixels_noise_through_texels_as_binning_pixels(sampler):
+    """White pixel noise of std 2 through the sampler, the background and the inference comes out as a
+    per-pixel noise of ~2. Through texels most cells of this parked 640x360 view are smaller than a pixel
+    and share its noise with their neighbours: the median the estimate takes is ~0.3 of the pixel variance,
+    and without the maps' noise gain it reported 1.2."""
+    from vehicle_nlos.background import GroundBackground
+    from vehicle_nlos.cornercam import CornerInference
+
+    s = GroundRaster(REGION, SHAPE, H0, texel_m=None, largest_texel_m=0.007) if sampler == "texels" \
+        else g.GroundSampler(REGION, SHAPE, H0)
+    gain = s.noise_gain(H0)
+    assert (0.2 < gain < 0.5) if sampler == "texels" else gain == 1.0
+    rng = np.random.default_rng(5)
+    bg, inference = GroundBackground(), CornerInference()
+    sigma = 2.0
+    for k in range(90):
+        image = np.clip(np.rint(120 + sigma * rng.standard_normal(SHAPE)), 0, 255).astype(np.uint8)
+        values, mask, n = s.sample(image, H0)
+        r = bg.update(values, mask, s.counts(H0), k / 30, n)
+        if r.valid:
+            p = inference.update(r.values, r.mask, r.counts, 1 / 30, r.n_pixels, s.noise_gain(H0))
+    assert p.valid and p.noise == pytest.approx(math.hypot(sigma, math.sqrt(1 / 12)), rel=0.08)
+
+
+def test_the_noise_gain_follows_the_texel_size_and_goes_with_the_maps():
+    """Texels finer than the pixels share them (cells of a third of a pixel's noise variance at weight 1);
+    coarser, each is an independent bilinear sample weighed as one: the gain rises with the texel size. The
+    maps a tracker process sends carry it (to_parts); a region out of view has no cell to tell it."""
+    from vehicle_nlos.ground_raster import TexelMaps
+
+    gains = [GroundRaster(REGION, SHAPE, H0, texel_m=t).compute_maps(H0).noise_gain for t in (0.005, 0.02, 0.05)]
+    assert 0.25 < gains[0] < gains[1] < gains[2] < 1.3, gains
+    raster = GroundRaster(REGION, SHAPE, H0, texel_m=0.02)
+    maps = raster.compute_maps(H0)
+    assert TexelMaps.from_parts(*maps.to_parts()).noise_gain == maps.noise_gain
+    away = np.array([[1.0, 0.0, 5000.0], [0.0, 1.0, 5000.0], [0.0, 0.0, 1.0]]) @ H0  # the region 5 km off
+    assert raster.compute_maps(away).n == 0 and math.isnan(raster.compute_maps(away).noise_gain)

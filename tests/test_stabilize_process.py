@@ -131,7 +131,8 @@ def test_a_ground_raster_is_made_alike_in_the_child_and_its_texel_maps_come_back
     for (r, maps), f in zip(results[1:], frames[1:6]):
         assert r.valid and isinstance(maps, TexelMaps)
         mine = raster.compute_maps(r.H)
-        assert (maps.crop, maps.n, maps.n_pixels) == (mine.crop, mine.n, mine.n_pixels) and maps.n > 1000
+        assert (maps.crop, maps.n, maps.n_pixels, maps.noise_gain) == (mine.crop, mine.n, mine.n_pixels,
+                                                                 mine.noise_gain) and maps.n > 1000
         for name in ("map_u", "map_v", "cell", "inv_texels", "counts"):
             x, y = getattr(maps, name), getattr(mine, name)
             assert x.dtype == y.dtype and x.shape == y.shape and np.array_equal(x, y), name

@@ -37,8 +37,11 @@ Three estimates, each robust to a target:
 
 - ``lambda``, the per-pixel variance: the median over cells of ``n (r - m)^2``
   (n pixels, mean residual r, bin mean m removes any psi-only signal) over
-  the chi-square(1) median 0.4549, on a rotating subset of ``noise_cells``
-  cells, averaged over ``noise_time_constant_s``. Reported as ``noise``.
+  the chi-square(1) median 0.4549 and the sampler's noise gain (what that
+  median gives for white pixel noise of variance 1: ground texels smaller than
+  a pixel share pixels, `ground_raster`), on a rotating subset of
+  ``noise_cells`` cells, averaged over ``noise_time_constant_s``. Reported as
+  ``noise``.
 - ``v_j``, the variance per pixel-equivalent of each psi bin, used as the
   weights ``W = diag(c / v)``: for groups of psi bins 1, 2 and 4 bearing bins
   wide, ``C (M - mean)^2`` of the group's mean residual M (C pixels), clipped
@@ -107,9 +110,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from vehicle_nlos.geometry import HALF_PI, psi_bin_centres
-from vehicle_nlos.stats import median
+from vehicle_nlos.stats import CHI2_1_MEDIAN, median
 
-CHI2_1_MEDIAN = 0.45493642311957283  # median of a chi-square variable with 1 degree of freedom
 QUANTISATION_VAR = 1.0 / 12.0  # an 8-bit pixel's rounding noise: no camera's noise variance is below it
 NOISE_SCALES = (1, 2, 4)  # widths, in bearing bins, at which the noise of the psi bins is measured
 
@@ -298,7 +300,8 @@ class CornerInference:
             self._qm = [np.zeros_like(q) for q in self._q]
         return self._A
 
-    def _update_noise(self, values: np.ndarray, w: np.ndarray, c: np.ndarray, s: np.ndarray, dt: float) -> None:
+    def _update_noise(self, values: np.ndarray, w: np.ndarray, c: np.ndarray, s: np.ndarray, dt: float,
+                      gain: float) -> None:
         # a rotating strided subset of at most noise_cells cells: O(1) per frame, every cell in turn
         size = values.size
         stride = max(1, -(-size // self.noise_cells))
@@ -313,7 +316,7 @@ class CornerInference:
         wi, ci, col = wi[usable], ci[usable], col[usable]
         d = values.ravel()[idx[usable]] - s[col] / ci  # the model depends on psi only: the bin mean removes it
         # E[w d^2] = lambda (1 - w / c): the bin mean contains the cell itself
-        lam_t = median(wi * d * d / (1.0 - wi / ci)) / CHI2_1_MEDIAN
+        lam_t = median(wi * d * d / (1.0 - wi / ci)) / CHI2_1_MEDIAN / gain
         if not (lam_t > 0 and math.isfinite(lam_t)):
             return
         # running mean of the first estimates, then an exponential average (no weight stuck on frame 1)
@@ -394,16 +397,17 @@ class CornerInference:
         return self._K, self._std, self._post_std
 
     def update(self, values: np.ndarray, mask: np.ndarray, counts: np.ndarray | None = None,
-               dt: float = 1 / 30, n_pixels: int | None = None) -> Profile:
+               dt: float = 1 / 30, n_pixels: int | None = None, noise_gain: float = 1.0) -> Profile:
         """The profile of one residual frame; invalid (with a reason) if too little was seen.
-        ``n_pixels``: the residual's image pixels (None: the counts' sum), for ``min_pixels``."""
+        ``n_pixels``: the residual's image pixels (None: the counts' sum), for ``min_pixels``; ``noise_gain``:
+        the sampler's (`msgs.GroundPatch.noise_gain`), which the per-pixel noise estimate is divided by."""
         self._rows(values.shape[1])
         w = mask.astype(np.float32) if counts is None else np.multiply(counts, mask, dtype=np.float32)
         c = w.sum(axis=0, dtype=np.float64)  # pixels per psi bin
         if n_pixels is None:
             n_pixels = int(c.sum())
         s = np.einsum("ij,ij->j", w, values).astype(np.float64)  # per-bin sums of pixel residuals
-        self._update_noise(values, w, c, s, dt)
+        self._update_noise(values, w, c, s, dt, noise_gain)
         self._update_bin_noise(c, s, dt)
         if n_pixels < self.min_pixels or self.lam is None or self._pooled is None:
             reason = f"only {n_pixels} pixels" if n_pixels < self.min_pixels else "noise not estimated yet"

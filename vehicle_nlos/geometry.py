@@ -606,6 +606,12 @@ class GroundSampler:
         """Image pixels per cell, ``(n_rho, n_psi)`` int32, for homography ``H``."""
         return self._maps_for_peek(H).counts
 
+    def noise_gain(self, H: np.ndarray) -> float:
+        """What a median over cells of count x squared value comes to per unit of pixel noise variance (per
+        chi-square(1) median), for white pixel noise: 1, a cell's value being the mean of its count of pixels
+        (`ground_raster.GroundRaster.noise_gain` is not 1)."""
+        return 1.0
+
     def _maps_for_peek(self, H: np.ndarray) -> PixelMaps:
         m = self._maps
         if m is not None and np.array_equal(m.H, np.asarray(H, dtype=np.float64)):
@@ -649,5 +655,5 @@ class GroundSampler:
         values, mask, n = self.sample(image, H)
         return msgs.GroundPatch(stamp=stamp, seq=seq, valid=valid, values=values, mask=mask,
                                 H=np.asarray(H, dtype=np.float64), counts=self.counts(H),
-                                quality=quality or msgs.StabQuality(), n_pixels=n,
+                                noise_gain=self.noise_gain(H), quality=quality or msgs.StabQuality(), n_pixels=n,
                                 rho_range=(self.region.rho_min, self.region.rho_max))

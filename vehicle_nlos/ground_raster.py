@@ -51,12 +51,23 @@ variance is about a third of a pixel's (0.34 measured), not more, but its
 neighbours share those pixels, so a larger weight would count them again.
 Neighbouring sub-pixel cells are still counted as independent; the inference's
 noise per group of psi bins (`cornercam`, measured on the data) absorbs that.
-The one figure it does not absorb is the reported per-pixel noise (`cornercam`'s
+The one figure it does not absorb is the per-pixel noise (`cornercam`'s
 ``lambda``, NOISE on NLOS_STATUS), a median over cells of the weight times the
 squared residual: where most cells are sub-pixel (95% of a parked 640x360
-view's) it comes out ~0.5-0.6 of the camera's (parked_approach_lossless 0.94
-grey against 1.89 in sim_data/README), and restricting it to cells of 2 or
-more pixels leaves too few cells at 640x360 (none on moving_empty).
+view's) that median is ~0.3 of the pixel variance. So the maps also carry the
+**noise gain**, what that median comes to per unit of pixel noise variance
+through these texels: white noise of variance 1 (a fixed image, seeded, so a
+replay repeats it) sampled through the maps on a fixed random sixteenth of the
+cells, ~0.15 ms a new ``H`` (within ~5% of all cells' figure while most of the
+region is in view). `cornercam` divides its median by it. Measured: white pixel
+noise of std 2.02 reads 2.09 at 640x360 and 2.03 at 960x540 (1.21 and 1.23
+without the gain; binning pixels 1.99, 1.98); on the drives (first 6 s),
+parked_approach_lossless 1.61 (binning pixels 1.66; 0.94 without the gain),
+parked_empty 1.28 (1.19), moving_approach 2.54 (1.87): a moving camera's
+residual also holds floor-texture error that is smooth within a pixel, which
+the gain, right for noise independent from pixel to pixel, scales up with it.
+Restricting the median to cells of 2 or more pixels instead leaves too few
+cells at 640x360 (none on moving_empty).
 ``n_pixels`` stays the image pixels the texels in view cover (uncapped), which
 the background and the inference report and test against ``min_pixels``, so a
 far, coarse view is not made available by its many sub-pixel cells (a moving
@@ -115,6 +126,7 @@ remap of the same texels, and the weights and the in-view test remain.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import cv2
@@ -122,12 +134,16 @@ import numpy as np
 
 from vehicle_nlos.errors import GeometryError
 from vehicle_nlos.geometry import GroundSampler, PolarGrid, as_homography, front_sign
+from vehicle_nlos.stats import CHI2_1_MEDIAN, median
 
 _ROW = 256  # texels per row of the remap maps (cv2.remap takes at most 32767 columns)
 TEXEL_RANGE_M = (0.002, 0.1)  # finer: millions of texels over a 3 m region, for no pixel footprint that small
 # a bilinear sample's noise variance is (2/3)^2 of a pixel's, averaged over where it falls between four pixels:
 # a texel coarser than the pixels is worth 2.25 pixels however many it spans (module doc: Counts)
 TEXEL_MAX_PIXELS = 2.25
+NOISE_GAIN_SHARE = 1 / 16  # share of the cells whose texels measure the noise gain (module doc: Counts)
+NOISE_GAIN_MIN_CELLS = 256  # fewer of those in view: all cells in view measure it
+_NOISE_SEED = 20261218  # the white noise image of the noise gain: the same every run
 
 
 @dataclass(slots=True)
@@ -144,11 +160,13 @@ class TexelMaps:
     inv_texels: np.ndarray  # flat float64 1 / texels per cell (0 where none)
     counts: np.ndarray  # (n_rho, n_psi) int32 weights in pixels, at least 1 where a texel is seen (module doc)
     n_pixels: int  # image pixels the texels in view cover
+    noise_gain: float  # median of counts x (cell mean of unit white noise)^2 per chi-square(1) median (module doc)
 
     def to_parts(self) -> tuple[dict[str, np.ndarray], dict[str, object]]:
         """``(arrays, meta)`` that `from_parts` makes these maps again from (the tracker process's ring)."""
         return ({"map_u": self.map_u, "map_v": self.map_v, "cell": self.cell, "inv_texels": self.inv_texels,
-                 "counts": self.counts}, {"H": self.H, "crop": self.crop, "n": self.n, "n_pixels": self.n_pixels})
+                 "counts": self.counts}, {"H": self.H, "crop": self.crop, "n": self.n, "n_pixels": self.n_pixels,
+                                   "noise_gain": self.noise_gain})
 
     @classmethod
     def from_parts(cls, arrays: dict[str, np.ndarray], meta: dict[str, object]) -> TexelMaps:
@@ -171,6 +189,9 @@ class GroundRaster(GroundSampler):
     _Y: np.ndarray = field(init=False, repr=False)  # (T,) ground Y
     _cells: np.ndarray = field(init=False, repr=False)  # (T,) intp cell of each texel
     _all: tuple[np.ndarray, np.ndarray] = field(init=False, repr=False)  # texels per cell and 1 / that, all in view
+    # the noise gain's texels: X, Y, their cell numbered among the measuring cells, and those cells' flat indices
+    _gain: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] = field(init=False, repr=False)
+    _noise: np.ndarray = field(init=False, repr=False)  # (h, w) float32 white noise of variance 1
     _texels: TexelMaps | None = field(init=False, default=None, repr=False)
 
     def __post_init__(self) -> None:
@@ -192,6 +213,11 @@ class GroundRaster(GroundSampler):
         self._cells = self.grid.cell_index(psi, rho[inside], inside=True)
         self._all = self._texels_per_cell(self._cells)
         self._X, self._Y = (np.ascontiguousarray(c[inside], dtype=np.float32) for c in (X, Y))
+        rng = np.random.default_rng(_NOISE_SEED)
+        share = np.flatnonzero((rng.random(self.grid.n_psi * self.grid.n_rho) < NOISE_GAIN_SHARE)[self._cells])
+        cells, local = np.unique(self._cells[share], return_inverse=True)
+        self._gain = (self._X[share], self._Y[share], local, cells)
+        self._noise = rng.standard_normal(self.image_shape[:2], dtype=np.float32)
 
     def _choose_grid(self, areas: np.ndarray | None = None) -> PolarGrid:
         if self.texel_m is None:
@@ -217,6 +243,10 @@ class GroundRaster(GroundSampler):
     def counts(self, H: np.ndarray) -> np.ndarray:
         """Weight of each cell in pixels, ``(n_rho, n_psi)`` int32, for homography ``H`` (module doc: Counts)."""
         return self._texels_for(H).counts
+
+    def noise_gain(self, H: np.ndarray) -> float:
+        """The per-pixel noise estimate's gain through these texels under ``H`` (module doc: Counts)."""
+        return self._texels_for(H).noise_gain
 
     def sample(self, image: np.ndarray, H: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
         """``(values, mask, n_pixels)``: cell means (float32, 0 where masked) of ``image`` under ``H``."""
@@ -257,8 +287,9 @@ class GroundRaster(GroundSampler):
         box = u.min(), u.max(), v.min(), v.max()  # NaN (a texel on the horizon) fails every test below
         if (wt.min() > 0 if front > 0 else wt.max() < 0) and box[0] >= 0 and box[1] <= w - 1 and box[2] >= 0 \
                 and box[3] <= h - 1:  # the whole region in view: no mask, no gather, no count
-            cell, (texels, inv) = self._cells, self._all
+            cell, (texels, inv), whole = self._cells, self._all, True
         else:
+            whole = False
             seen = (np.sign(wt) == front) & (u >= 0) & (u <= w - 1) & (v >= 0) & (v <= h - 1)
             idx = np.flatnonzero(seen)
             u, v, wt, cell = u.take(idx), v.take(idx), wt.take(idx), self._cells.take(idx)  # take: 2/3 of a[idx]'s time
@@ -279,13 +310,41 @@ class GroundRaster(GroundSampler):
         sampled = np.bincount(cell, weights=np.minimum(covered, TEXEL_MAX_PIXELS), minlength=texels.size)
         # a cell with texels has a weight of at least 1; one without has none (its sum is 0)
         counts = np.maximum(np.rint(sampled), texels > 0).astype(np.int32).reshape(self.grid.shape)
+        gain = self._noise_gain(G, front, counts, whole)
         maps = []
         for c, o in ((u, u0), (v, v0)):
             m = np.zeros(-(-n // _ROW) * _ROW, np.float32)
             np.subtract(c, np.float32(o), out=m[:n])
             maps.append(m.reshape(-1, _ROW))
         return TexelMaps(H=H.copy(), map_u=maps[0], map_v=maps[1], crop=(v0, v1, u0, u1), n=int(n),
-                       cell=cell, inv_texels=inv, counts=counts, n_pixels=int(round(float(covered.sum()))))
+                       cell=cell, inv_texels=inv, counts=counts, n_pixels=int(round(float(covered.sum()))),
+                       noise_gain=gain)
+
+    def _noise_gain(self, G: np.ndarray, front: float, counts: np.ndarray, whole: bool) -> float:
+        """Median over the measuring share of the cells in view of weight x (cell mean of the unit white noise
+        image)^2, per chi-square(1) median; their texels placed by ``G`` (ground to image, float32, as
+        `compute_maps` places every texel: the same texels are in view; ``whole``: all are) and ``counts`` the
+        cells' weights. NaN with fewer than 16 such cells in view."""
+        X, Y, cell, flat = self._gain
+        h, w = self.image_shape
+        wt = G[2, 0] * X + G[2, 1] * Y + G[2, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u = (G[0, 0] * X + G[0, 1] * Y + G[0, 2]) / wt
+            v = (G[1, 0] * X + G[1, 1] * Y + G[1, 2]) / wt
+        if not whole:
+            seen = np.flatnonzero((np.sign(wt) == front) & (u >= 0) & (u <= w - 1) & (v >= 0) & (v <= h - 1))
+            u, v, cell = u.take(seen), v.take(seen), cell.take(seen)
+        texels = np.bincount(cell, minlength=flat.size)
+        has = texels > 0
+        if np.count_nonzero(has) < 16:
+            return math.nan
+        n = cell.size
+        maps = [np.zeros(-(-n // _ROW) * _ROW, np.float32) for _ in range(2)]
+        maps[0][:n], maps[1][:n] = u, v
+        noise = cv2.remap(self._noise, maps[0].reshape(-1, _ROW), maps[1].reshape(-1, _ROW), cv2.INTER_LINEAR,
+                          borderMode=cv2.BORDER_REPLICATE).ravel()[:n]
+        means = np.bincount(cell, weights=noise, minlength=flat.size)[has] / texels[has]
+        return median(counts.ravel().take(flat[has]) * means * means) / CHI2_1_MEDIAN
 
     def _texels_per_cell(self, cell: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Texels per cell (flat) of the texels in ``cell``, and float64 1 / that (0 where none)."""

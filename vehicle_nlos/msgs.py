@@ -125,6 +125,9 @@ class GroundPatch(_CellWeights, Message):
     # it (the counts add up to n_pixels); through texels, the pixels they cover, at least 1 (ground_raster.py).
     # None: 1 per mask cell
     counts: np.ndarray | None = None
+    # what cornercam's per-pixel noise estimate (a median over cells of counts x squared value) comes to per unit
+    # of pixel noise variance: 1 binning pixels; through texels less, most cells being sub-pixel (ground_raster.py)
+    noise_gain: float = 1.0
     rho_range: tuple[float, float] | None = None  # (rho_min, rho_max) of the grid's observation region (m)
     faults: Fault = Fault.NONE  # why an invalid patch is invalid, where the camera said (CORRUPT_FRAME)
 
@@ -139,6 +142,7 @@ class Residual(_CellWeights, Message):
     n_pixels: int = 0  # image pixels in the mask cells
     reset: bool = False  # the background was re-initialised at this frame
     counts: np.ndarray | None = None  # int32 weight of each cell, as `GroundPatch.counts`; None: 1 per mask cell
+    noise_gain: float = 1.0  # the patch's (`GroundPatch.noise_gain`)
     faults: Fault = Fault.NONE  # why an invalid residual is invalid (STARTUP, BACKGROUND_RESET; the patch's)
 
 

@@ -12,6 +12,8 @@ import math
 
 import numpy as np
 
+CHI2_1_MEDIAN = 0.45493642311957283  # median of a chi-square variable with 1 degree of freedom
+
 
 def median(x: np.ndarray) -> float:
     """The median of ``x`` (flattened) as ``float(np.median(x))`` gives it: NaN when ``x`` is empty or holds a NaN."""
