@@ -99,6 +99,48 @@ def test_calibrate_changes_only_the_homography_of_the_drive(drive_copy) -> None:
     assert {k: v for k, v in after.items() if k != "corner"} == {k: v for k, v in doc.items() if k != "corner"}
 
 
+@pytest.mark.parametrize("style", ["block", "flow"])
+def test_calibrate_keeps_the_drive_files_comments_and_layout(drive_copy, capsys, style) -> None:
+    """Only the homography's text changes, in the style it was written in: a hand-written drive.yaml's
+    comments, key order and spacing stay (PyYAML's dump dropped every comment); the old value is printed."""
+    import yaml
+
+    H = drive.load(drive_copy).image_to_ground.tolist()
+    rows = (f"[{', '.join(repr(v) for v in r)}]" for r in H)
+    value = ("\n    - " + "\n    - ".join(rows)) if style == "block" else f" [{', '.join(rows)}]  # from the rig"
+    text = (f"# drive 17, test track, 2026-12-01\nformat: 1   # the spec's\n\nvideo: {drive_copy.with_name('video.mp4').name}"
+            f"\nfps: 30.0\ncamera:\n  width: 640\n  height: 360\n  K: {drive.load(drive_copy).camera.K.tolist()}\n"
+            f"corner:  # by hand\n  image_to_ground:{value}\nrecorder: {{version: 3}}  # ours\n")
+    drive_copy.write_text(text)
+    assert main(["calibrate", str(drive_copy), *MOUNTING]) == 0
+    out = capsys.readouterr().out
+    assert "not kept" not in out and f"it was {yaml.safe_dump(H, default_flow_style=True, width=10**6).strip()}" in out
+    after = drive_copy.read_text()
+    new = drive.load(drive_copy).image_to_ground
+    assert not np.allclose(new, H)
+    before_lines, after_lines = text.splitlines(), after.splitlines()
+    changed = [i for i, (a, b) in enumerate(zip(before_lines, after_lines)) if a != b]
+    assert len(after_lines) == len(before_lines)
+    assert all("[" in before_lines[i] for i in changed) and changed  # the homography's lines, nothing else
+    assert "# drive 17" in after and "# by hand" in after and "# ours" in after and "# the spec's" in after
+    assert ("# from the rig" in after) == (style == "flow")
+
+
+def test_a_homography_that_cannot_be_edited_in_place_rewrites_the_drive_and_says_so(drive_copy, capsys) -> None:
+    """An alias to an anchor used elsewhere: editing the anchor would change the other use too, so the drive
+    is written anew from its keys (as before), the other use keeps its value, and the command says so."""
+    import yaml
+
+    doc = yaml.safe_load(drive_copy.read_text())
+    H = doc["corner"]["image_to_ground"]
+    text = drive_copy.read_text().replace("  image_to_ground:", "  image_to_ground: &h")
+    drive_copy.write_text(text + "recorder_copy: *h\n")
+    assert main(["calibrate", str(drive_copy), *MOUNTING]) == 0
+    assert "comments and layout are not kept" in capsys.readouterr().out
+    after = yaml.safe_load(drive_copy.read_text())
+    assert after["recorder_copy"] == H and after["corner"]["image_to_ground"] != H
+
+
 @pytest.fixture
 def drive_copy(tmp_path):
     """A copy of parked_approach's drive.yaml (the video linked) that calibrate may rewrite."""

@@ -28,6 +28,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import yaml
 
 from vehicle_nlos.errors import ConfigError, GeometryError
 from vehicle_nlos.geometry import is_singular
@@ -114,8 +115,6 @@ def from_points(pixels: np.ndarray, ground: np.ndarray) -> np.ndarray:
 def param_file_text(H: np.ndarray, size: tuple[int, int] | None = None) -> str:
     """The text of a ROS 2 parameter file giving the stabilizer this first-frame homography, and the
     ``(width, height)`` of the frames it is for (the stabilizer refuses frames of another size)."""
-    import yaml
-
     params: dict[str, list] = {"image_to_ground": [float(v) for v in np.ravel(H)]}
     if size is not None:
         params["image_size"] = [int(size[0]), int(size[1])]
@@ -260,10 +259,12 @@ def run(args: argparse.Namespace) -> int:
     if overlay_image is not None:
         _write(args.overlay, overlay_image, "--overlay")
     try:
-        drive_mod.save_homography(d.path, H)
+        kept = drive_mod.save_homography(d.path, H)
     except OSError as exc:
         raise ConfigError(f"cannot write: {exc.strerror or exc}", file=d.path) from None
-    print(f"wrote corner.image_to_ground to {d.path}")
+    print(f"wrote corner.image_to_ground to {d.path}"
+          + ("" if kept else " (written anew from its keys: its comments and layout are not kept)"))
+    print(f"  it was {yaml.safe_dump(d.image_to_ground.tolist(), default_flow_style=True, width=10**6).strip()}")
     if args.params:
         print(f"parameter file: {args.params} "
               f"(vehicle-nlos launch launch/vehicle.launch.yaml calibration:={args.params})")

@@ -184,17 +184,50 @@ def save(drive: Drive) -> Path:
     return drive.path
 
 
-def save_homography(path: str | Path, H: np.ndarray) -> Path:
+def save_homography(path: str | Path, H: np.ndarray) -> bool:
     """Set ``corner.image_to_ground`` of the drive.yaml at ``path`` to ``H``, every other key as it was
-    (unknown keys are the spec's to keep: a recorder's own; ``video`` as written, not resolved). YAML
-    comments do not survive (PyYAML does not keep them)."""
+    (unknown keys are the spec's to keep: a recorder's own; ``video`` as written, not resolved).
+
+    Only the value's text is replaced, in the style it was written in (block rows or a flow list), so the
+    file's comments, key order and layout stay as the user wrote them. True when it could; False when the
+    file was written anew from its parsed keys instead (a value this cannot place, such as an alias to an
+    anchor used elsewhere: the edited text is parsed back and must give the old document with only the new
+    homography), which PyYAML cannot do with comments."""
     path = Path(path)
     load(path)  # a drive this could break is refused first
-    doc = yamlio.safe_load(path.read_text(encoding="utf-8"), unique_keys=True)
+    text = path.read_text(encoding="utf-8")
+    doc = yamlio.safe_load(text, unique_keys=True)
     doc["corner"]["image_to_ground"] = np.asarray(H, dtype=float).tolist()
-    path.write_text(yaml.safe_dump(doc, sort_keys=False, default_flow_style=None, allow_unicode=True),
-                    encoding="utf-8")
-    return path
+    edited = _edit_homography(text, doc["corner"]["image_to_ground"])
+    try:
+        kept = edited is not None and yamlio.safe_load(edited, unique_keys=True) == doc
+    except yaml.YAMLError:
+        kept = False
+    path.write_text(edited if kept else yaml.safe_dump(doc, sort_keys=False, default_flow_style=None,
+                                                        allow_unicode=True), encoding="utf-8")
+    return kept
+
+
+def _edit_homography(text: str, rows: list[list[float]]) -> str | None:
+    """``text`` with the value node of ``corner.image_to_ground`` replaced by ``rows``; None if not found."""
+    try:
+        root = yaml.compose(text, Loader=yaml.SafeLoader)
+    except yaml.YAMLError:
+        return None
+    node = root
+    for key in ("corner", "image_to_ground"):
+        if not isinstance(node, yaml.MappingNode):
+            return None
+        node = next((v for k, v in node.value if isinstance(k, yaml.ScalarNode) and k.value == key), None)
+    if not isinstance(node, yaml.SequenceNode) or not node.value:
+        return None
+    flow = [yaml.safe_dump(r, default_flow_style=True, width=10**6).strip() for r in rows]  # floats read back as floats
+    start = node.start_mark.index
+    if node.flow_style:
+        return text[:start] + "[" + ", ".join(flow) + "]" + text[node.end_mark.index:]
+    # a block sequence ends where the next token starts (after the newline): replace up to its last row's end
+    indent = "\n" + " " * node.start_mark.column
+    return text[:start] + indent.join(f"- {r}" for r in flow) + text[node.value[-1].end_mark.index:]
 
 
 @dataclass(slots=True)
