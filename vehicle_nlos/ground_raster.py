@@ -58,8 +58,8 @@ view's) that median is ~0.3 of the pixel variance. So the maps also carry the
 **noise gain**, what that median comes to per unit of pixel noise variance
 through these texels: white noise of variance 1 (a fixed image, seeded, so a
 replay repeats it) sampled through the maps on a fixed random sixteenth of the
-cells, ~0.15 ms a new ``H`` (within ~5% of all cells' figure while most of the
-region is in view). `cornercam` divides its median by it. Measured: white pixel
+cells, ~0.15 ms a new ``H`` (within ~6% of all cells' figure while most of the
+region is in view, ~20% as it leaves the view). `cornercam` divides its median by it. Measured: white pixel
 noise of std 2.02 reads 2.09 at 640x360 and 2.03 at 960x540 (1.21 and 1.23
 without the gain; binning pixels 1.99, 1.98); on the drives (first 6 s),
 parked_approach_lossless 1.61 (binning pixels 1.66; 0.94 without the gain),
@@ -142,7 +142,6 @@ TEXEL_RANGE_M = (0.002, 0.1)  # finer: millions of texels over a 3 m region, for
 # a texel coarser than the pixels is worth 2.25 pixels however many it spans (module doc: Counts)
 TEXEL_MAX_PIXELS = 2.25
 NOISE_GAIN_SHARE = 1 / 16  # share of the cells whose texels measure the noise gain (module doc: Counts)
-NOISE_GAIN_MIN_CELLS = 256  # fewer of those in view: all cells in view measure it
 _NOISE_SEED = 20261218  # the white noise image of the noise gain: the same every run
 
 
