@@ -73,14 +73,39 @@ def test_video_round_trip(tmp_path, frames, codec, encoding):
     assert np.all(np.diff(means) > 0)  # decoded in presentation order
 
 
-def test_mono8_of_yuv_video_is_the_y_plane(tmp_path):
-    """mono8 from YUV video is the decoder's luma plane as stored: limited-range BT.601 Y."""
+def test_mono8_of_yuv_video_is_the_y_plane_in_full_range(tmp_path):
+    """mono8 from YUV video is the decoder's luma plane; a limited-range one (16-235, what an encoder stores
+    unless it says full range) stretched to 0-255 as FFmpeg's own conversion to BGR stretches it: the same
+    grey levels as bgr8, as the OpenCV fallback and as the frames themselves. A full-range plane (the sim's
+    yuvj420p) is the stored luma exactly."""
+    from vehicle_nlos.camera.video import LIMITED_TO_FULL, limited_range
+
     rng = np.random.default_rng(3)
     frames = [cv2.GaussianBlur(rng.integers(0, 256, (H, W, 3), dtype=np.uint8), (7, 7), 2) for _ in range(5)]
-    path = write_video(tmp_path / "y.mkv", frames, FPS, "ffv1-yuv")  # lossless in YUV 4:2:0
-    out = read_all(source_for_path(path, fps=FPS, encoding="mono8"))
-    expected = 16 + gray(frames[2]).astype(float) * 219 / 255
-    assert np.abs(out[2].image - expected).max() <= 2.0
+    path = write_video(tmp_path / "y.mkv", frames, FPS, "ffv1-yuv")  # lossless in YUV 4:2:0, limited range
+    mono = read_all(source_for_path(path, fps=FPS, encoding="mono8"))
+    bgr = read_all(source_for_path(path, fps=FPS, encoding="bgr8"))
+    # the stored Y plane, 16 + 219/255 of these, was up to 12 levels off at this frame's extremes
+    assert np.abs(mono[2].image.astype(float) - gray(frames[2])).max() <= 3.0
+    assert np.abs(mono[2].image.astype(float) - gray(bgr[2].image)).max() <= 3.0
+    assert limited_range("yuv420p", 0) and limited_range("nv12", 1)
+    assert not limited_range("yuvj420p", 0) and not limited_range("yuv420p", 2) and not limited_range("gray", 0)
+    assert LIMITED_TO_FULL[16] == 0 and LIMITED_TO_FULL[235] == 255 and LIMITED_TO_FULL[0] == 0
+
+
+def test_a_full_range_video_is_read_as_stored(tmp_path):
+    """The simulator's full-range H.264 (yuvj420p, here lossless at crf 0): mono8 is its luma exactly, with no
+    stretch (every committed drive is such a video)."""
+    from vehicle_nlos.sim.codec import CodecSpec, VideoWriter
+
+    rng = np.random.default_rng(4)
+    frames = [rng.integers(0, 256, (96, 192), dtype=np.uint8) for _ in range(3)]
+    writer = VideoWriter(tmp_path / "full.mp4", CodecSpec(name="h264", crf=0), 192, 96, FPS)
+    for f in frames:
+        writer.write(f)
+    writer.close()
+    out = read_all(source_for_path(tmp_path / "full.mp4", fps=FPS, encoding="mono8"))
+    assert len(out) == 3 and all(np.array_equal(o.image, f) for o, f in zip(out, frames))
 
 
 def test_video_container_clock_and_opencv_backend(tmp_path, frames):

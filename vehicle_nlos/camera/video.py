@@ -5,7 +5,12 @@ decoder rejects (``InvalidDataError``) or a frame it had to conceal
 (``is_corrupt``) becomes an invalid frame instead of a silently smeared one,
 and container timestamps reveal frames missing from the file. It also hands
 out the decoder's Y plane, which is the mono8 image for free (no colour
-conversion; values are the stored luma, usually limited range 16-235).
+conversion). A limited-range ("TV", 16-235) Y plane, what most recorders and
+H.264 encoders store unless they say full range (``yuvj`` formats, colour range
+JPEG), is stretched to 0-255 by a table, as FFmpeg's conversion to grey or BGR
+stretches it (`LIMITED_TO_FULL`): a drive's grey levels then do not depend on
+its container, on mono8 or bgr8, or on the OpenCV fallback, and match image
+folders and bags.
 
 ``threads`` > 1 (0: as many as useful) decode slices of one frame in
 parallel; the default is 1 because the files at hand hold one slice per
@@ -38,7 +43,15 @@ from vehicle_nlos.errors import SourceError
 _PLANAR_Y = frozenset({"gray", "yuv420p", "yuvj420p", "yuv422p", "yuvj422p", "yuv444p", "yuvj444p",
                        "yuv440p", "yuvj440p", "yuv411p", "yuv410p", "nv12", "nv21", "nv16", "nv24"})
 DEFAULT_ERR_DETECT = "crccheck+bitstream+buffer+explode"
+_FULL_RANGE = 2  # AVColorRange AVCOL_RANGE_JPEG; 0 unspecified and 1 MPEG are limited for YUV, as in FFmpeg
+# limited-range luma (16 black, 235 white) to full range, rounded and clipped, as FFmpeg's conversion does
+LIMITED_TO_FULL = np.clip(np.rint((np.arange(256) - 16) * 255 / 219), 0, 255).astype(np.uint8)
 _REORDER = 8  # decoded frames held back to put decode errors in presentation order
+
+
+def limited_range(pix_fmt: str, color_range: int) -> bool:
+    """A Y plane of ``pix_fmt`` stored in limited range (16-235): YUV that does not say full range."""
+    return pix_fmt != "gray" and not pix_fmt.startswith("yuvj") and color_range != _FULL_RANGE
 
 
 class VideoSource(Source):
@@ -204,6 +217,8 @@ class VideoSource(Source):
         elif vf.format.name in _PLANAR_Y:
             plane = vf.planes[0]
             image = np.frombuffer(plane, np.uint8).reshape(vf.height, plane.line_size)[:, : vf.width]
+            if limited_range(vf.format.name, vf.color_range):
+                image = cv2.LUT(np.ascontiguousarray(image), LIMITED_TO_FULL)
         else:
             image = vf.to_ndarray(format="gray")
         turns = round(vf.rotation / 90) % 4  # the display matrix (a phone's portrait video), as OpenCV applies it
