@@ -277,18 +277,19 @@ def test_image_folder_reads_the_further_formats_opencv_decodes(tmp_path, suffix)
 
 
 def test_float_images_come_out_8_bit_as_16_bit_ones_do(tmp_path):
-    """A PFM (floats) is 8-bit as a Radiance .hdr is by imread (1.0 -> 255, saturated) and as a 16-bit PNG is
-    (its top 8 bits): the same picture in each is the same frame. imread's own 8-bit read of a PFM gave 0 and
-    1 (IMREAD_COLOR) or nothing (IMREAD_GRAYSCALE of a colour one). Through a drive.yaml, upper-case suffixes."""
+    """A PFM or a 32-bit float TIFF is 8-bit as a Radiance .hdr is by imread (1.0 -> 255, saturated) and as a
+    16-bit PNG or TIFF is (its top 8 bits): the same picture in each is the same frame. imread's own 8-bit read
+    of a PFM gave 0 and 1 (IMREAD_COLOR) or nothing (IMREAD_GRAYSCALE of a colour one), of a float TIFF nothing.
+    Through a drive.yaml, upper-case suffixes."""
     frames = pattern_frames(4)
     bright = [f.astype(np.float32) / 255.0 for f in frames]
     bright[1][:8, :8] = 3.0  # above white: saturated, as imread does a .hdr's
     bright[2][:8, :8] = -1.0
-    kinds = {"pfm": ".PFM", "hdr": ".hdr", "png16": ".png"}
+    kinds = {"pfm": ".PFM", "hdr": ".hdr", "png16": ".png", "tiff32": ".tiff", "tiff16": ".tif"}
     for kind, suffix in kinds.items():
         (tmp_path / kind).mkdir()
         for k, f in enumerate(bright):
-            image = f if kind != "png16" else np.rint(np.clip(f, 0, 1) * 65535).astype(np.uint16)
+            image = np.rint(np.clip(f, 0, 1) * 65535).astype(np.uint16) if kind in ("png16", "tiff16") else f
             assert cv2.imwrite(str(tmp_path / kind / f"{k:06d}{suffix}"), image)
     grey_pfm = tmp_path / "pfm_grey"  # one channel: bgr8 is it three times
     grey_pfm.mkdir()
@@ -309,6 +310,8 @@ def test_float_images_come_out_8_bit_as_16_bit_ones_do(tmp_path):
             assert np.array_equal(got["pfm"][k].image, ref)
             assert np.abs(got["hdr"][k].image.astype(int) - ref).max() <= 1  # RGBE: 8 bits of mantissa
             assert np.abs(got["png16"][k].image.astype(int) - ref).max() <= 1
+            assert np.array_equal(got["tiff32"][k].image, ref)  # read as nothing before
+            assert np.abs(got["tiff16"][k].image.astype(int) - ref).max() <= 1  # an integer TIFF: imread's read
             grey = gray(frames[k])
             assert np.array_equal(got["pfm_grey"][k].image, grey if encoding == "mono8" else cv2.merge([grey] * 3))
         assert got["pfm"][1].image[:8, :8].min() == 255 and got["pfm"][2].image[:8, :8].max() == 0

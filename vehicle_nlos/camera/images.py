@@ -2,7 +2,7 @@
 
 Every file comes out 8-bit, as from the other sources: cv2.imread itself keeps the top 8 bits of 16-bit
 PNG/TIFF/JPEG 2000 and 10/12-bit AVIF, and maps a Radiance .hdr's floats by 1.0 -> 255 (saturated); a PFM
-(floats too) is mapped here the same way. An animated GIF/APNG is one frame: its first.
+and a floating-point TIFF (floats too, which imread refuses to read as 8-bit) are mapped here the same way. An animated GIF/APNG is one frame: its first.
 """
 
 from __future__ import annotations
@@ -22,7 +22,9 @@ from vehicle_nlos.errors import SourceError
 # variable says otherwise).
 IMAGE_SUFFIXES = frozenset({".png", ".apng", ".jpg", ".jpeg", ".jpe", ".bmp", ".dib", ".tif", ".tiff", ".pbm",
                             ".pgm", ".ppm", ".pnm", ".webp", ".jp2", ".j2k", ".avif", ".gif", ".hdr", ".pfm"})
-FLOAT_SUFFIXES = frozenset({".pfm"})  # read as stored and made 8-bit here: imread's own 8-bit read of them is wrong
+# read as stored first and, when floats, made 8-bit here: imread's own 8-bit read of a PFM is wrong, of a float
+# TIFF nothing (libtiff: "can not handle images with 32-bit samples"); an integer TIFF is then read by imread
+FLOAT_SUFFIXES = frozenset({".pfm", ".tif", ".tiff"})
 SIZE_PROBE = 5  # images read at open to find the folder's frame size
 
 
@@ -79,15 +81,19 @@ class ImageFolderSource(Source):
     def _imread(self, file: Path) -> np.ndarray | None:
         """``file`` in the source's encoding, or None if it cannot be read.
 
-        A PFM is read as stored: imread's IMREAD_COLOR truncates its floats to 0 and 1, and its IMREAD_GRAYSCALE
-        fails on a colour one. Its floats then go the way imread takes a Radiance .hdr's, so that both come out
-        alike: to 8-bit colour by 1.0 -> 255, then to grey.
+        A PFM, or a TIFF that may hold floats, is read as stored: imread's IMREAD_COLOR truncates a PFM's
+        floats to 0 and 1, its IMREAD_GRAYSCALE fails on a colour one, and both fail on a float TIFF. Floats then
+        go the way imread takes a Radiance .hdr's, so that all come out alike: to 8-bit colour by 1.0 -> 255,
+        then to grey. Anything else (an integer TIFF) is read again by imread in the source's encoding, which
+        also turns it as its EXIF orientation says (a read as stored does not).
         """
         if file.suffix.lower() not in FLOAT_SUFFIXES:
             return cv2.imread(str(file), self._flag)
         image = cv2.imread(str(file), cv2.IMREAD_UNCHANGED)
-        if image is None or image.dtype != np.float32:  # not a PFM after all: imread reads it by its content
+        if image is None or image.dtype.kind != "f":  # not floats: imread reads it by its content
             return None if image is None else cv2.imread(str(file), self._flag)
+        if image.ndim == 3 and image.shape[2] == 4:  # BGRA: the alpha is not the picture
+            image = image[..., :3]
         image = float_to_8bit(image)
         if image.ndim == 2 and self.encoding == "bgr8":
             return cv2.cvtColor(image, cv2.COLOR_GRAY2BGR)
