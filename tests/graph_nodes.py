@@ -35,7 +35,6 @@ class FakeCamera(SourceNode):
     def on_start(self) -> None:
         self.pub = self.create_publisher("camera/image_raw")
         self.seq = 0
-        self.publish_s: list[float] = []  # how long each publish() took (camera must never block)
         self.t0 = time.monotonic()
         self.finished_at: float | None = None
         self.stopped = False
@@ -59,9 +58,7 @@ class FakeCamera(SourceNode):
         img = rng.integers(0, 256, size=(h, w), dtype=np.uint8)
         msg = Image(stamp=self.param("stamp_offset") + self.seq / self.param("fps"), seq=self.seq, image=img,
                     encoding="mono8")
-        t = time.perf_counter()
         self.pub.publish(msg)
-        self.publish_s.append(time.perf_counter() - t)
         self.seq += 1
         return True
 
