@@ -11,7 +11,7 @@ camera_ingest:
     duration_s: 0.0            # files: this many seconds of drive (0 = to the end)
     clock: fps                 # files: fps (k/fps, drive-format.md) | container (its own stamps)
     read_ahead: 4              # files: frames decoded ahead in a thread while the graph works (0 = off)
-    encoding: mono8            # mono8 (luma; the Y plane of YUV video) | bgr8
+    encoding: mono8            # mono8 (luma: the Y plane of YUV video, limited range stretched to 0-255) | bgr8
     frame_id: camera
     # live cameras
     device: ""                 # v4l2: /dev/videoN; depthai: MxID/serial or IP ('' = first USB device)
@@ -21,7 +21,8 @@ camera_ingest:
     board_socket: CAM_A        # depthai: AUTO or CAM_A .. CAM_J
     # locked by default: auto exposure / white balance move the floor by far more than the 0.1% signal
     auto_exposure: false
-    exposure_us: 10000         # 10 ms: a whole number of 100 Hz (50 Hz mains) flicker periods
+    exposure_us: 10000         # 10 ms: a whole number of 100 Hz (50 Hz mains) flicker periods; 60 Hz mains: 8333
+                               # (or 16667): street lights flicker at twice the mains frequency
     iso: 400                   # depthai sensitivity
     gain: -1.0                 # v4l2 gain (-1 = leave as the camera has it)
     auto_white_balance: false
