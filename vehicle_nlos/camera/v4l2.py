@@ -177,7 +177,8 @@ class V4L2Source(Source):
     def _grab(self, cap: cv2.VideoCapture) -> None:
         seq = -1
         failures = 0
-        clock = DriverClock(cap.get(cv2.CAP_PROP_FPS) or self.fps, self.log, self.describe())
+        rate = cap.get(cv2.CAP_PROP_FPS)  # what the driver agreed to; -1 or 0 when it does not say
+        clock = DriverClock(rate if rate > 0 else self.fps, self.log, self.describe())
         while not self._stop.is_set():
             try:
                 ok, img = cap.read()
