@@ -91,6 +91,39 @@ def test_blind_inputs_never_give_clear(codec, kwargs, fault):
         assert status[f"FAULT_{bit.name}"] == int(bool(fault & bit))
 
 
+def test_nlos_status_tells_what_happened_since_the_last_one_not_only_the_last_frame(codec):
+    """One corrupt frame between two NLOS_STATUS frames (the detector then says UNAVAILABLE with STARTUP
+    while it warms again) is on the next NLOS_STATUS, and only that one; STAB_STATE is the period's worst:
+    a parked car's shake, STATIC and TRACKING frames in turn, is TRACKING, not whichever the tick fell on,
+    and one LOST frame is LOST."""
+    rec = Recorder(codec)
+    logic = CanAlertLogic(codec, rec)
+    states = [StabState.STATIC, StabState.TRACKING] * 15
+    for k in range(30):  # 0.0-0.97 s: a frame at 0.5 s is corrupt, then the warm-up
+        t = k / FPS
+        if k == 15:
+            d = det(t, AlertLevel.UNAVAILABLE, valid=False, faults=Fault.CORRUPT_FRAME, stab_state=states[k])
+        elif k > 15:
+            d = det(t, AlertLevel.UNAVAILABLE, valid=False, faults=Fault.STARTUP, stab_state=states[k])
+        else:
+            d = det(t, stab_state=states[k])
+        logic.on_detection(d, t)
+        if k in (10, 29):  # status ticks at 0.33 s and 0.97 s
+            logic.on_status_tick(t)
+    before, after = (sig for _, sig in rec.statuses())
+    assert before["FAULT_CORRUPT_FRAME"] == 0 and before["STAB_STATE"] == "TRACKING"
+    assert after["FAULT_CORRUPT_FRAME"] == 1 and after["FAULT_STARTUP"] == 1 and after["STAB_STATE"] == "TRACKING"
+    for k in range(30, 36):  # still frames, then one the stabiliser lost
+        logic.on_detection(det(k / FPS, stab_state=StabState.STATIC), k / FPS)
+    logic.on_status_tick(36 / FPS)
+    logic.on_detection(det(36 / FPS, stab_state=StabState.LOST), 36 / FPS)
+    logic.on_detection(det(37 / FPS, stab_state=StabState.STATIC), 37 / FPS)
+    logic.on_status_tick(37 / FPS)
+    still, lost = (sig for _, sig in rec.statuses()[2:])
+    assert still["STAB_STATE"] == "STATIC" and still["FAULT_CORRUPT_FRAME"] == 0 and still["FAULT_STARTUP"] == 0
+    assert lost["STAB_STATE"] == "LOST"
+
+
 def test_detection_timeout_gives_unavailable_then_recovers(codec):
     rec = Recorder(codec)
     logic = CanAlertLogic(codec, rec, AlertConfig(detection_timeout_s=0.3))

@@ -56,6 +56,12 @@ Rules (shared/spec/can-alerts.md):
   does arrive is still seen.
 - While the camera is silent (stale), NLOS_STATUS says STAB_STATE LOST,
   PIXEL_COUNT 0 and NOISE UNKNOWN: the last frame's figures no longer hold.
+- NLOS_STATUS covers the frames since the one before it, not only the last:
+  its fault bits are every bit a detection of the period had (a corrupt frame
+  between two status frames, then UNAVAILABLE with STARTUP while the detector
+  warms again, was told only as STARTUP), and STAB_STATE is the period's worst
+  (LOST, then INIT, then TRACKING, then STATIC: a parked car's idle shake made
+  it flip STATIC / TRACKING with whichever frame the tick fell on).
 """
 
 from __future__ import annotations
@@ -75,6 +81,8 @@ STATUS = "NLOS_STATUS"
 NOISE_UNKNOWN = "UNKNOWN"  # NOISE value-table entry for "no estimate"
 
 Transmit = Callable[[can.Message, float], bool]  # (frame, now) -> went out?
+# how much a stabiliser state says is wrong: NLOS_STATUS reports the worst of its period's (module doc)
+_STATE_RANK = {StabState.STATIC: 0, StabState.TRACKING: 1, StabState.INIT: 2, StabState.LOST: 3}
 FRAME_GAPS = 2.5  # the detection timeout is at least this many of the recent frame spacings
 
 
@@ -118,6 +126,8 @@ class CanAlertLogic:
         self._fault_until = -math.inf
         self._unreported = {ALERT: False, STATUS: False}  # a failure not yet told on this message
         self._tried_level: AlertLevel | None = None  # level of the last NLOS_ALERT attempted
+        self._period_faults = Fault.NONE  # the detections' fault bits since the last NLOS_STATUS
+        self._period_state: StabState | None = None  # their worst stabiliser state
         self.frames_sent = 0
         self.send_errors = 0
 
@@ -132,6 +142,10 @@ class CanAlertLogic:
             self._first_stamp = None
         self._det = det
         self._det_arrival = now
+        self._period_faults |= Fault(int(det.faults))
+        state = StabState(int(det.stab_state))
+        if self._period_state is None or _STATE_RANK[state] > _STATE_RANK[self._period_state]:
+            self._period_state = state
         if not det.faults & Fault.NO_FRAMES:  # a silent camera's placeholder is not a processed frame
             self._stamps.append(det.stamp)
             if self._first_stamp is None:
@@ -150,7 +164,9 @@ class CanAlertLogic:
     def on_status_tick(self, now: float) -> None:
         """The periodic NLOS_STATUS."""
         _, faults = self.assess(now, STATUS)
+        faults |= self._period_faults
         state, pixels, noise = self._health(now)
+        self._period_faults, self._period_state = Fault.NONE, None
         signals: dict[str, float | int | str] = {
             "STAB_STATE": int(state),
             "FRAME_RATE": self._clip(STATUS, "FRAME_RATE", self.frame_rate(now)),
@@ -215,14 +231,16 @@ class CanAlertLogic:
         return now - self._det_arrival > self.detection_timeout()
 
     def _health(self, now: float) -> tuple[StabState, int, float]:
-        """Stabiliser state, pixel count and noise as NLOS_STATUS reports them: the last detection's while
-        frames come, LOST / 0 / unknown once the camera is silent (INIT before any)."""
+        """Stabiliser state, pixel count and noise as NLOS_STATUS reports them: the period's worst state and
+        the last detection's figures while frames come, LOST / 0 / unknown once the camera is silent (INIT
+        before any)."""
         det = self._det
         if det is None:
             return StabState.INIT, 0, math.nan
         if self._stale(now):
             return StabState.LOST, 0, math.nan
-        return StabState(int(det.stab_state)), int(det.n_pixels), float(det.noise)
+        state = self._period_state if self._period_state is not None else StabState(int(det.stab_state))
+        return state, int(det.n_pixels), float(det.noise)
 
     def status(self, now: float) -> CanStatus:
         """The ``nlos/can_status`` message: what was sent, how the bus is doing, and NLOS_STATUS's health
@@ -230,6 +248,7 @@ class CanAlertLogic:
         level, faults = self.assess(now, ALERT)
         det = self._det
         state, pixels, noise = self._health(now)
+        faults |= self._period_faults
         return CanStatus(stamp=now, seq=det.seq if det is not None else 0, valid=level != AlertLevel.UNAVAILABLE,
                          level=level, frames_sent=self.frames_sent, send_errors=self.send_errors,
                          faults=faults, frame_rate=self.frame_rate(now), stab_state=state, n_pixels=pixels,
