@@ -153,9 +153,10 @@ def test_listen_errors_are_one_line(tmp_path, capsys):
     assert "frames.txt" in err and "candump -L" in err
 
 
-def test_listen_live_on_a_virtual_bus(codec, capsys):
+def test_listen_live_on_a_virtual_bus(codec, capsys, caplog):
     """Live: frames on a virtual bus are decoded; when the sender stops, a timeout is reported (the
-    listener runs 3 s: ample time after the 0.6 s of sending, on a busy machine too)."""
+    listener runs 3 s: ample time after the 0.6 s of sending, on a busy machine too). It warns that a
+    virtual bus is one process's: a replay in another terminal cannot reach it."""
     channel = "listen-live"
     result = {}
     listener = threading.Thread(target=lambda: result.setdefault("rc", cli.main(
@@ -182,6 +183,7 @@ def test_listen_live_on_a_virtual_bus(codec, capsys):
     assert alert[-1]["event"] == "timeout"
     assert not [r for r in alert if r["event"] not in ("update", "timeout")]
     assert any(r["message"] == "NLOS_STATUS" and r["event"] == "timeout" for r in rows)  # never sent
+    assert "a bus inside one process" in caplog.text
 
 
 def test_receiver_rejects_implausible_frames_whole(codec):

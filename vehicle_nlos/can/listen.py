@@ -33,6 +33,7 @@ from pathlib import Path
 from typing import Any, TextIO
 
 import can
+from can.interfaces.virtual import VirtualBus
 
 from vehicle_nlos.can.bus import open_bus
 from vehicle_nlos.can.codec import DBC_PATH, Codec
@@ -107,6 +108,9 @@ def run(args: argparse.Namespace) -> int:
 
 def _listen_live(args: argparse.Namespace, receiver: AlertReceiver, out: _Printer) -> None:
     bus = open_bus(args.interface, args.channel, args.bitrate)
+    if isinstance(bus, VirtualBus):
+        log.warning("the virtual interface is a bus inside one process: a sender in another process (a replay, "
+                    "a launched graph) cannot reach it; listen on SocketCAN (vcan0) or decode its --can-log")
     poll = min(st.timeout_s for st in receiver.states.values()) / 4
     end = time.monotonic() + args.duration if args.duration > 0 else float("inf")
     receiver.start(time.time())
