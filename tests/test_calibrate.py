@@ -99,31 +99,42 @@ def test_calibrate_changes_only_the_homography_of_the_drive(drive_copy) -> None:
     assert {k: v for k, v in after.items() if k != "corner"} == {k: v for k, v in doc.items() if k != "corner"}
 
 
-@pytest.mark.parametrize("style", ["block", "flow"])
+@pytest.mark.parametrize("style", ["block", "flow", "nested", "crlf"])
 def test_calibrate_keeps_the_drive_files_comments_and_layout(drive_copy, capsys, style) -> None:
-    """Only the homography's text changes, in the style it was written in: a hand-written drive.yaml's
-    comments, key order and spacing stay (PyYAML's dump dropped every comment); the old value is printed."""
+    """Only the nine numbers change, each where it stands: a hand-written drive.yaml's comments (on the
+    rows' lines, between them, after the matrix), key order, spacing and line endings stay (PyYAML's dump
+    dropped every comment; a first in-place edit lost those inside and just after the value); the old value
+    is printed."""
     import yaml
 
     H = drive.load(drive_copy).image_to_ground.tolist()
-    rows = (f"[{', '.join(repr(v) for v in r)}]" for r in H)
-    value = ("\n    - " + "\n    - ".join(rows)) if style == "block" else f" [{', '.join(rows)}]  # from the rig"
+    rows = [f"[{', '.join(repr(v) for v in r)}]" for r in H]
+    if style == "flow":
+        value = f" [{rows[0]},  # row 0\n    {rows[1]},\n    # the horizon row\n    {rows[2]}]  # from the rig"
+    elif style == "nested":  # what yaml.safe_dump writes without flow style
+        value = "".join(f"\n  - - {r[0]!r}\n    - {r[1]!r}  # row {i}\n    - {r[2]!r}" for i, r in enumerate(H))
+    else:
+        value = f"\n    - {rows[0]}  # row 0\n    # the horizon row\n    - {rows[1]}\n    - {rows[2]}  # row 2"
     text = (f"# drive 17, test track, 2026-12-01\nformat: 1   # the spec's\n\nvideo: {drive_copy.with_name('video.mp4').name}"
             f"\nfps: 30.0\ncamera:\n  width: 640\n  height: 360\n  K: {drive.load(drive_copy).camera.K.tolist()}\n"
-            f"corner:  # by hand\n  image_to_ground:{value}\nrecorder: {{version: 3}}  # ours\n")
-    drive_copy.write_text(text)
+            f"corner:  # by hand\n  image_to_ground:{value}\n  # after the matrix\nrecorder: {{version: 3}}  # ours\n")
+    newline = "\r\n" if style == "crlf" else "\n"
+    drive_copy.write_bytes(text.replace("\n", newline).encode())
     assert main(["calibrate", str(drive_copy), *MOUNTING]) == 0
     out = capsys.readouterr().out
     assert "not kept" not in out and f"it was {yaml.safe_dump(H, default_flow_style=True, width=10**6).strip()}" in out
-    after = drive_copy.read_text()
-    new = drive.load(drive_copy).image_to_ground
-    assert not np.allclose(new, H)
+    raw = drive_copy.read_bytes().decode()
+    assert raw.count("\r\n") == (raw.count("\n") if style == "crlf" else 0)  # the file's own line endings
+    after = raw.replace("\r\n", "\n")
+    assert not np.allclose(drive.load(drive_copy).image_to_ground, H)
     before_lines, after_lines = text.splitlines(), after.splitlines()
-    changed = [i for i, (a, b) in enumerate(zip(before_lines, after_lines)) if a != b]
     assert len(after_lines) == len(before_lines)
-    assert all("[" in before_lines[i] for i in changed) and changed  # the homography's lines, nothing else
-    assert "# drive 17" in after and "# by hand" in after and "# ours" in after and "# the spec's" in after
-    assert ("# from the rig" in after) == (style == "flow")
+    changed = [(a, b) for a, b in zip(before_lines, after_lines) if a != b]
+    assert changed
+    for a, b in changed:  # only numbers changed, before the line's comment
+        assert a.partition("#")[2] == b.partition("#")[2] and a.lstrip()[:1] == b.lstrip()[:1]
+    comments = [line[line.index("#"):] for line in before_lines if "#" in line]
+    assert [line[line.index("#"):] for line in after_lines if "#" in line] == comments  # every one, in place
 
 
 def test_a_homography_that_cannot_be_edited_in_place_rewrites_the_drive_and_says_so(drive_copy, capsys) -> None:

@@ -188,28 +188,34 @@ def save_homography(path: str | Path, H: np.ndarray) -> bool:
     """Set ``corner.image_to_ground`` of the drive.yaml at ``path`` to ``H``, every other key as it was
     (unknown keys are the spec's to keep: a recorder's own; ``video`` as written, not resolved).
 
-    Only the value's text is replaced, in the style it was written in (block rows or a flow list), so the
-    file's comments, key order and layout stay as the user wrote them. True when it could; False when the
-    file was written anew from its parsed keys instead (a value this cannot place, such as an alias to an
-    anchor used elsewhere: the edited text is parsed back and must give the old document with only the new
-    homography), which PyYAML cannot do with comments."""
+    Only the nine numbers' text is replaced, each where it stands, so every other byte of the file stays as
+    the user wrote it: comments (on the rows' lines and between them too), layout, line endings, a tag or an
+    anchor. True when it could; False when the file was written anew from its parsed keys instead, which
+    PyYAML cannot do with comments: the edited text is parsed back and must give the old document with only
+    the new homography (it does not when an alias elsewhere shares the homography's anchor)."""
     path = Path(path)
     load(path)  # a drive this could break is refused first
-    text = path.read_text(encoding="utf-8")
+    text = path.read_bytes().decode("utf-8")  # as stored: a CRLF file stays CRLF
     doc = yamlio.safe_load(text, unique_keys=True)
     doc["corner"]["image_to_ground"] = np.asarray(H, dtype=float).tolist()
     edited = _edit_homography(text, doc["corner"]["image_to_ground"])
     try:
-        kept = edited is not None and yamlio.safe_load(edited, unique_keys=True) == doc
+        kept = edited is not None and _same(yamlio.safe_load(edited, unique_keys=True), doc)
     except yaml.YAMLError:
         kept = False
-    path.write_text(edited if kept else yaml.safe_dump(doc, sort_keys=False, default_flow_style=None,
-                                                        allow_unicode=True), encoding="utf-8")
+    out = edited if kept else yaml.safe_dump(doc, sort_keys=False, default_flow_style=None, allow_unicode=True)
+    path.write_bytes(out.encode("utf-8"))
     return kept
 
 
+def _same(a: Any, b: Any) -> bool:
+    """The same YAML document, a NaN equal to a NaN (``.nan != .nan`` in Python)."""
+    return yaml.safe_dump(a, sort_keys=True) == yaml.safe_dump(b, sort_keys=True)
+
+
 def _edit_homography(text: str, rows: list[list[float]]) -> str | None:
-    """``text`` with the value node of ``corner.image_to_ground`` replaced by ``rows``; None if not found."""
+    """``text`` with each number of ``corner.image_to_ground`` replaced by the one of ``rows`` at its place;
+    None if the value is not three rows of three plain numbers."""
     try:
         root = yaml.compose(text, Loader=yaml.SafeLoader)
     except yaml.YAMLError:
@@ -219,15 +225,16 @@ def _edit_homography(text: str, rows: list[list[float]]) -> str | None:
         if not isinstance(node, yaml.MappingNode):
             return None
         node = next((v for k, v in node.value if isinstance(k, yaml.ScalarNode) and k.value == key), None)
-    if not isinstance(node, yaml.SequenceNode) or not node.value:
+    if not (isinstance(node, yaml.SequenceNode) and len(node.value) == len(rows)
+            and all(isinstance(r, yaml.SequenceNode) and len(r.value) == len(row) for r, row in zip(node.value, rows))):
         return None
-    flow = [yaml.safe_dump(r, default_flow_style=True, width=10**6).strip() for r in rows]  # floats read back as floats
-    start = node.start_mark.index
-    if node.flow_style:
-        return text[:start] + "[" + ", ".join(flow) + "]" + text[node.end_mark.index:]
-    # a block sequence ends where the next token starts (after the newline): replace up to its last row's end
-    indent = "\n" + " " * node.start_mark.column
-    return text[:start] + indent.join(f"- {r}" for r in flow) + text[node.value[-1].end_mark.index:]
+    cells = [(c, v) for r, row in zip(node.value, rows) for c, v in zip(r.value, row)]
+    if not all(isinstance(c, yaml.ScalarNode) and c.style is None for c, _ in cells):
+        return None  # a quoted number is a string to YAML: leave it to the rewrite
+    for c, v in sorted(cells, key=lambda cv: -cv[0].start_mark.index):  # from the end: earlier marks stay right
+        number = yaml.safe_dump([v], default_flow_style=True, width=10**6).strip()[1:-1]  # a float YAML reads back
+        text = text[:c.start_mark.index] + number + text[c.end_mark.index:]
+    return text
 
 
 @dataclass(slots=True)
