@@ -84,7 +84,8 @@ class FakeV4L2Capture:
     """Stands in for cv2.VideoCapture on a V4L2 camera: frames at ~500 Hz, controls recorded.
 
     Each read's buffer timestamp (``CAP_PROP_POS_MSEC``) is ``stamp(k)`` of the frame's number
-    (default: 1 ms before the read on CLOCK_MONOTONIC, as a uvcvideo camera stamps)."""
+    (default: every 2 ms from its opening on CLOCK_MONOTONIC: a camera stamps its own frame period,
+    whatever the host's scheduling of the reads)."""
 
     def __init__(self, device, api, *, frames_before_unplug=10**9, refuse=(), stamp=None):
         self.device, self.api = device, api
@@ -93,7 +94,8 @@ class FakeV4L2Capture:
         self.k = 0
         self.frames_before_unplug = frames_before_unplug
         self.released = False
-        self.stamp = stamp or (lambda k: (time.monotonic() - 0.001) * 1000.0)
+        t0 = time.monotonic()
+        self.stamp = stamp or (lambda k: (t0 + 0.002 * k) * 1000.0)
         self.stamps: list[float] = []  # the buffer timestamps given, in s
 
     def get(self, prop):
@@ -186,36 +188,63 @@ def test_v4l2_frames_carry_the_drivers_capture_stamps_and_its_drops(tmp_path):
     assert sum(f.dropped for f in got[1:]) == got[-1].seq - got[0].seq - (len(got) - 1) > 0
 
 
-@pytest.mark.parametrize("clock, why", [
-    ("realtime", r"timestamps are 1\.7e\+09 s ahead of CLOCK_MONOTONIC"),
-    ("none", "gives no buffer timestamps"),
-    ("backwards", "did not increase"),
-])
-def test_a_v4l2_driver_clock_that_is_not_monotonic_falls_back_to_arrival_stamps(clock, why, caplog):
-    """A driver on the wall clock, without stamps, or whose stamps stop increasing: frames are stamped as
-    they arrive (still increasing), said once; the drops it would have counted are not guessed."""
+def _clock_run(driver, arrivals, fps=30.0):
+    """(stamps, drops, warnings) of a DriverClock fed driver stamps (s) and arrival times (s)."""
     from vehicle_nlos.camera.v4l2 import DriverClock
 
     log = logging.getLogger("test.v4l2")
-    c = DriverClock(30.0, log, "v4l2:/dev/video0")
+    records = []
+    handler = logging.Handler()
+    handler.emit = records.append
+    log.addHandler(handler)
+    try:
+        c = DriverClock(fps, log, "v4l2:/dev/video0")
+        out = [c.next(d * 1000.0, a) for d, a in zip(driver, arrivals)]
+    finally:
+        log.removeHandler(handler)
+    return [s for s, _ in out], [n for _, n in out], [r.getMessage() for r in records]
+
+
+@pytest.mark.parametrize("clock, why", [
+    ("realtime", r"timestamps are 1\.7e\+09 s ahead of CLOCK_MONOTONIC"),
+    ("none", "gives no buffer timestamps"),
+    ("stuck", "3 buffer timestamps in a row did not increase"),
+])
+def test_a_v4l2_driver_clock_that_is_not_monotonic_falls_back_to_arrival_stamps(clock, why):
+    """A driver on the wall clock, without stamps, or whose stamps stop increasing (3 in a row): frames are
+    stamped as they arrive (still increasing), said once; no drop is guessed from arrival times."""
     now = 1000.0
-    driver = {"realtime": lambda k: (1.7e9 + k / 30) * 1000, "none": lambda k: 0.0,
-              "backwards": lambda k: (now - 0.01 + (k if k < 3 else 3 - k) / 30) * 1000}[clock]
-    stamps, lost = [], []
-    with caplog.at_level(logging.WARNING, logger="test.v4l2"):
-        for k in range(8):
-            s, n = c.next(driver(k), now + k / 10)  # arrivals 3 periods apart: no drop is counted from them
-            stamps.append(s)
-            lost.append(n)
-    assert all(b > a for a, b in zip(stamps, stamps[1:]))
-    warned = [r.getMessage() for r in caplog.records]
-    assert len(warned) == 1 and re.search(why, warned[0]) and "stamped when they arrive" in warned[0]
-    first_arrival = 0 if clock != "backwards" else 3
-    assert stamps[first_arrival:] == [now + k / 10 for k in range(first_arrival, 8)]
-    if clock == "backwards":  # the driver's stamps while they were good, and their gaps
-        assert stamps[:3] == [pytest.approx(now - 0.01 + k / 30) for k in range(3)] and lost == [0] * 8
+    k = np.arange(8)
+    driver = {"realtime": 1.7e9 + k / 30, "none": 0.0 * k,
+              "stuck": now - 0.01 + np.minimum(k, 2) / 30}[clock]  # the driver's clock stops at frame 2
+    arrivals = now + k / 10  # 3 periods apart: were they counted, every frame would be 2 drops
+    stamps, lost, warned = _clock_run(driver, arrivals)
+    assert all(b > a for a, b in zip(stamps, stamps[1:])) and lost == [0] * 8
+    assert re.search(why, warned[-1]) and "stamped when they arrive" in warned[-1]
+    first = {"realtime": 0, "none": 0, "stuck": 5}[clock]  # stuck: frames 3 and 4 just after frame 2's stamp
+    assert stamps[first:] == [pytest.approx(a) for a in arrivals[first:]]
+    if clock == "stuck":
+        assert stamps[:3] == [pytest.approx(d) for d in driver[:3]] and len(warned) == 2
+        assert stamps[2] < stamps[3] < stamps[4] < stamps[2] + 1e-5
     else:
-        assert lost == [0] * 8
+        assert len(warned) == 1
+
+
+def test_a_v4l2_driver_clock_survives_one_glitch_and_counts_drops_against_the_cameras_own_rate():
+    """One repeated stamp (a buffer handed out twice) is taken as just after the last, said once, and the
+    driver's clock goes on; a camera that cannot keep the rate its driver reports (15 frames/s of 30:
+    exposure-limited) has no drops, each of its frames counted as one against the reported rate did; a
+    real drop is still one."""
+    now = 1000.0
+    driver = [now + k / 30 for k in range(5)] + [now + 4 / 30] + [now + k / 30 for k in range(5, 10)]
+    stamps, lost, warned = _clock_run(driver, [d + 0.004 for d in driver])
+    assert len(warned) == 1 and "did not increase" in warned[0] and "taken as just after" in warned[0]
+    assert stamps[6:] == [pytest.approx(d) for d in driver[6:]] and stamps[5] == pytest.approx(driver[4] + 1e-6)
+    assert lost == [0] * 11
+    slow = [now + k / 15 for k in range(20) if k != 12]  # 15 frames/s, frame 12 dropped by the driver
+    stamps, lost, warned = _clock_run(slow, [d + 0.004 for d in slow], fps=30.0)
+    assert not warned and sum(lost[3:]) == 1 and lost[12] == 1  # the first gaps: the reported rate's guess
+    assert sum(lost[:3]) <= 2
 
 
 def test_a_v4l2_grab_thread_that_fails_loses_the_camera_instead_of_going_silent(tmp_path, caplog):
@@ -263,6 +292,44 @@ def test_v4l2_close_never_releases_the_camera_under_a_read_that_hangs(tmp_path, 
     while not made[0].released and time.monotonic() < deadline:
         time.sleep(0.01)
     assert made[0].released
+
+
+def test_a_v4l2_grab_thread_abandoned_in_a_hung_read_stays_off_the_next_connection(tmp_path, caplog):
+    """close() gives up on a hung read and the camera is opened again: when the old read returns, its thread
+    releases the old capture and stops; it does not feed the new connection its frames (it did: the stop flag
+    and the slot were the source's, cleared and replaced by the reopen)."""
+    import threading
+
+    gate = threading.Event()
+
+    class Hanging(FakeV4L2Capture):
+        def read(self):
+            if self.k >= 3:
+                gate.wait(10)
+            return super().read()
+
+    class Second(FakeV4L2Capture):
+        def read(self):
+            ok, img = super().read()
+            return ok, (np.full_like(img, 200) if ok else img)
+
+    made = []
+    src = source_class("v4l2")(str(tmp_path / "video0"), capture_factory=lambda d, api: made.append(
+        (Hanging if not made else Second)(d, api)) or made[-1])
+    src.close_wait_s = 0.2
+    src.open()
+    while made[0].k < 3:
+        time.sleep(0.01)
+    src.close()
+    src.open()  # a reconnect while the old thread is still in its read
+    gate.set()
+    got = [src.read() for _ in range(20)]
+    src.close()
+    assert all(f is not None and f.image[0, 0] == 200 for f in got)  # the second camera's frames only
+    deadline = time.monotonic() + 5
+    while not made[0].released and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert made[0].released and made[0].k <= 4  # the old thread read once more, then stopped
 
 
 def test_v4l2_refused_exposure_lock_is_logged_and_unplug_raises_device_lost(tmp_path, caplog):

@@ -27,10 +27,12 @@ import logging
 import math
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from pathlib import Path
 
 import cv2
+import numpy as np
 
 from vehicle_nlos.camera.base import Frame, LatestSlot, Source
 from vehicle_nlos.errors import SourceError
@@ -38,6 +40,9 @@ from vehicle_nlos.errors import SourceError
 V4L2_EXPOSURE_MANUAL = 1
 V4L2_EXPOSURE_APERTURE_PRIORITY = 3
 MAX_STAMP_AGE_S = 0.5  # a first driver stamp further than this from CLOCK_MONOTONIC now is on another clock
+PERIOD_GAPS = 15  # the frame period is the median of this many recent gaps between driver stamps
+MIN_PERIOD_GAPS = 2  # fewer gaps seen: the driver's reported rate is the period
+GLITCHES_BEFORE_ARRIVAL = 3  # this many stamps in a row that do not increase: the driver's clock is not used
 
 
 class DriverClock:
@@ -47,44 +52,73 @@ class DriverClock:
     first frame). Drivers stamp on CLOCK_MONOTONIC (``V4L2_BUF_FLAG_TIMESTAMP_MONOTONIC``;
     uvcvideo by default), the clock of ``time.monotonic()``; one that does not (uvcvideo's
     ``clock=realtime`` option, a driver without stamps) is told by the first frame's distance
-    from now, and then, as when a later stamp does not increase, frames are stamped on
-    arrival, said once in the log. A gap of more than 3/4 of a period beyond one frame is a
-    frame the driver dropped (the same tolerance as the files' `base.NominalClock`).
+    from now, and then frames are stamped on arrival, said once in the log. A stamp that does
+    not increase (a buffer handed out twice) is taken as just after the previous one, with a
+    warning; `GLITCHES_BEFORE_ARRIVAL` of them in a row switch to arrival stamps too.
+
+    Drops: the frame period is measured, the median of the last `PERIOD_GAPS` gaps between
+    stamps (a camera that cannot keep the rate its driver reports, exposure-limited at 15
+    frames/s of a reported 30, runs at its own period: counted against the reported one, every
+    frame was a drop); a gap of n periods, rounded, is n - 1 frames the driver dropped. Until
+    `MIN_PERIOD_GAPS` gaps are seen the period is the rate the driver reports (``fps``; none: no
+    drop is counted).
     """
 
     def __init__(self, fps: float, log: logging.Logger, name: str) -> None:
-        self.fps = fps if fps > 0 and math.isfinite(fps) else 0.0
+        self.period = 1.0 / fps if fps > 0 and math.isfinite(fps) else math.nan  # until gaps are measured
         self.log, self.name = log, name
         self.driver: bool | None = None  # None until the first frame decides
         self.last: float | None = None
+        self.gaps: deque[float] = deque(maxlen=PERIOD_GAPS)
+        self.glitches = 0  # stamps in a row that did not increase
+        self.warned_glitch = False
 
     def next(self, driver_ms: float, arrival: float) -> tuple[float, int]:
         """``(stamp, frames the driver dropped just before this one)`` of a frame read at ``arrival``
         (monotonic s) whose buffer timestamp OpenCV gave as ``driver_ms``."""
         t = driver_ms / 1000.0
-        if self.driver is not False:
-            why = self._unusable(t, arrival)
+        if self.driver is None:
+            why = self._other_clock(t, arrival)
             if why:
-                self.log.warning("%s: %s; frames are stamped when they arrive", self.name, why)
-                self.driver = False
+                self._to_arrival(why)
             else:
                 self.driver = True
+        if self.driver and self.last is not None and t <= self.last:
+            self.glitches += 1
+            if self.glitches >= GLITCHES_BEFORE_ARRIVAL:
+                self._to_arrival(f"{self.glitches} buffer timestamps in a row did not increase")
+            else:
+                if not self.warned_glitch:
+                    self.log.warning("%s: a buffer timestamp did not increase (%.6f s after %.6f s); taken as "
+                                     "just after it", self.name, t, self.last)
+                    self.warned_glitch = True
+                self.last += 1e-6
+                return self.last, 0
         if not self.driver:
             t = arrival if self.last is None else max(arrival, self.last + 1e-6)
             self.last = t
             return t, 0
-        lost = 0 if self.last is None or not self.fps else max(math.floor((t - self.last) * self.fps + 0.25) - 1, 0)
+        self.glitches = 0
+        lost = 0
+        if self.last is not None:
+            gap = t - self.last
+            period = float(np.median(self.gaps)) if len(self.gaps) >= MIN_PERIOD_GAPS else self.period
+            if period > 0:  # NaN: no rate to count against yet
+                lost = max(round(gap / period) - 1, 0)
+            self.gaps.append(gap)
         self.last = t
         return t, lost
 
-    def _unusable(self, t: float, arrival: float) -> str:
+    def _to_arrival(self, why: str) -> None:
+        self.log.warning("%s: %s; frames are stamped when they arrive", self.name, why)
+        self.driver = False
+
+    def _other_clock(self, t: float, arrival: float) -> str:
         if not t > 0:
             return "the driver gives no buffer timestamps"
-        if self.last is None and abs(arrival - t) > MAX_STAMP_AGE_S:
+        if abs(arrival - t) > MAX_STAMP_AGE_S:
             return (f"the driver's buffer timestamps are {abs(t - arrival):.3g} s "
                     f"{'ahead of' if t > arrival else 'behind'} CLOCK_MONOTONIC (another clock)")
-        if self.last is not None and t <= self.last:
-            return f"a buffer timestamp did not increase ({t:.6f} s after {self.last:.6f} s)"
         return ""
 
 
@@ -128,10 +162,11 @@ class V4L2Source(Source):
             cap.release()
             raise SourceError(f"v4l2: cannot open {self.device} (busy, not a capture device, or no permission)")
         self._configure(cap)
-        self._cap = cap
-        self._slot = LatestSlot()
-        self._stop.clear()
-        self._thread = threading.Thread(target=self._grab_loop, name=f"v4l2-grab-{self.device}", daemon=True)
+        # each connection its own slot and stop flag: a grab thread left in a hung read by close() that
+        # returns after a reconnect must not feed, close or keep running on the new connection
+        self._cap, self._slot, self._stop = cap, LatestSlot(), threading.Event()
+        self._thread = threading.Thread(target=self._grab_loop, args=(cap, self._slot, self._stop),
+                                        name=f"v4l2-grab-{self.device}", daemon=True)
         self._thread.start()
 
     def _configure(self, cap: cv2.VideoCapture) -> None:
@@ -161,25 +196,23 @@ class V4L2Source(Source):
                                                                           "auto white balance",
                                                                           "white balance") else "")
 
-    def _grab_loop(self) -> None:
+    def _grab_loop(self, cap: cv2.VideoCapture, slot: LatestSlot, stop: threading.Event) -> None:
         """Read frames as fast as the device delivers; a failed read means the device is gone."""
-        cap = self._cap
-        assert cap is not None
         try:
-            self._grab(cap)
+            self._grab(cap, slot, stop)
         except Exception as exc:  # the reader must not wait for a thread that is gone: the camera is lost
             self.log.exception("%s: the grab thread failed", self.describe())
-            self._slot.close(f"{self.describe()}: the grab thread failed ({exc!r})")
+            slot.close(f"{self.describe()}: the grab thread failed ({exc!r})")
         finally:
-            if self._stop.is_set() and self._cap is None:  # closed while this thread was reading: release here
+            if stop.is_set() and self._cap is not cap:  # closed while this thread was reading: release here
                 cap.release()
 
-    def _grab(self, cap: cv2.VideoCapture) -> None:
+    def _grab(self, cap: cv2.VideoCapture, slot: LatestSlot, stop: threading.Event) -> None:
         seq = -1
         failures = 0
         rate = cap.get(cv2.CAP_PROP_FPS)  # what the driver agreed to; -1 or 0 when it does not say
         clock = DriverClock(rate if rate > 0 else self.fps, self.log, self.describe())
-        while not self._stop.is_set():
+        while not stop.is_set():
             try:
                 ok, img = cap.read()
             except cv2.error:
@@ -187,13 +220,13 @@ class V4L2Source(Source):
             if not ok:
                 failures += 1
                 if failures >= 3:
-                    self._slot.close(f"{self.describe()}: the camera stopped delivering frames")
+                    slot.close(f"{self.describe()}: the camera stopped delivering frames")
                     return
                 continue
             failures = 0
             stamp, lost = clock.next(cap.get(cv2.CAP_PROP_POS_MSEC), time.monotonic())
             seq += 1 + lost
-            self._slot.put(Frame(img, stamp, seq, lost))
+            slot.put(Frame(img, stamp, seq, lost))
 
     def _read(self) -> Frame | None:
         frame = self._slot.take(self.timeout_s)  # raises DeviceLost when the grabber gave up
