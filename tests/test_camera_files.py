@@ -702,3 +702,16 @@ def test_a_run_of_invalid_frames_is_one_warning_and_a_count(caplog):
             pass
     said = [r.getMessage() for r in caplog.records]
     assert said == ["damaged: frame 5 invalid: bad", "damaged: 10 invalid frames in a row, up to frame 14"]
+
+
+def test_a_float_image_of_counts_reads_white_and_says_so_once(tmp_path, caplog):
+    """Floats are read with 1.0 as white (as a Radiance .hdr): a float TIFF holding counts (0-255, as some
+    scientific tools write) saturates, and the log says why, once for the folder."""
+    folder = tmp_path / "counts"
+    folder.mkdir()
+    for k in range(3):
+        assert cv2.imwrite(str(folder / f"{k:03d}.tiff"), np.full((H, W), 120.0, np.float32))
+    out = read_all(source_class("images")(folder))
+    assert len(out) == 3 and all(f.valid and f.image.min() == 255 for f in out)
+    warned = [r for r in caplog.records if "1.0 as white" in r.getMessage()]
+    assert len(warned) == 1 and "000.tiff" in warned[0].getMessage()

@@ -101,8 +101,9 @@ def test_nlos_status_tells_what_happened_since_the_last_one_not_only_the_last_fr
     states = [StabState.STATIC, StabState.TRACKING] * 15
     for k in range(30):  # 0.0-0.97 s: a frame at 0.5 s is corrupt, then the warm-up
         t = k / FPS
-        if k == 15:
-            d = det(t, AlertLevel.UNAVAILABLE, valid=False, faults=Fault.CORRUPT_FRAME, stab_state=states[k])
+        if k == 15:  # as the chain makes it: the stabiliser's invalid patch says LOST, the detector STAB_LOST
+            d = det(t, AlertLevel.UNAVAILABLE, valid=False, faults=Fault.CORRUPT_FRAME | Fault.STAB_LOST,
+                    stab_state=StabState.LOST)
         elif k > 15:
             d = det(t, AlertLevel.UNAVAILABLE, valid=False, faults=Fault.STARTUP, stab_state=states[k])
         else:
@@ -113,6 +114,7 @@ def test_nlos_status_tells_what_happened_since_the_last_one_not_only_the_last_fr
     before, after = (sig for _, sig in rec.statuses())
     assert before["FAULT_CORRUPT_FRAME"] == 0 and before["STAB_STATE"] == "TRACKING"
     assert after["FAULT_CORRUPT_FRAME"] == 1 and after["FAULT_STARTUP"] == 1 and after["STAB_STATE"] == "TRACKING"
+    assert after["FAULT_STAB_LOST"] == 0  # the stabiliser had no image; it did not lose track
     for k in range(30, 36):  # still frames, then one the stabiliser lost
         logic.on_detection(det(k / FPS, stab_state=StabState.STATIC), k / FPS)
     logic.on_status_tick(36 / FPS)
@@ -122,6 +124,27 @@ def test_nlos_status_tells_what_happened_since_the_last_one_not_only_the_last_fr
     still, lost = (sig for _, sig in rec.statuses()[2:])
     assert still["STAB_STATE"] == "STATIC" and still["FAULT_CORRUPT_FRAME"] == 0 and still["FAULT_STARTUP"] == 0
     assert lost["STAB_STATE"] == "LOST"
+
+
+def test_a_period_whose_nlos_status_failed_to_send_is_told_by_the_next(codec):
+    """The corrupt frame of a period whose NLOS_STATUS the bus refused is on the next NLOS_STATUS, beside
+    FAULT_CAN_SEND (the period was reset before the send, and lost)."""
+    rec = Recorder(codec)
+    logic = CanAlertLogic(codec, rec)
+    for k in range(12):
+        t = k / FPS
+        bad = k == 5
+        logic.on_detection(det(t, AlertLevel.UNAVAILABLE if bad else AlertLevel.CLEAR, valid=not bad,
+                               faults=Fault.CORRUPT_FRAME if bad else Fault.NONE), t)
+    rec.fail = True
+    logic.on_status_tick(12 / FPS)
+    rec.fail = False
+    logic.on_detection(det(13 / FPS), 13 / FPS)
+    logic.on_status_tick(0.6)
+    (_, status), = rec.statuses()
+    assert status["FAULT_CORRUPT_FRAME"] == 1 and status["FAULT_CAN_SEND"] == 1
+    logic.on_status_tick(0.8)
+    assert rec.statuses()[-1][1]["FAULT_CORRUPT_FRAME"] == 0
 
 
 def test_detection_timeout_gives_unavailable_then_recovers(codec):

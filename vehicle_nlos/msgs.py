@@ -126,7 +126,8 @@ class GroundPatch(_CellWeights, Message):
     # None: 1 per mask cell
     counts: np.ndarray | None = None
     # what cornercam's per-pixel noise estimate (a median over cells of counts x squared value) comes to per unit
-    # of pixel noise variance: 1 binning pixels; through texels less, most cells being sub-pixel (ground_raster.py)
+    # of pixel noise variance: 1 binning pixels; through texels ~0.3 where most cells are sub-pixel, up to ~1.3
+    # for texels much coarser than the pixels (ground_raster.py)
     noise_gain: float = 1.0
     rho_range: tuple[float, float] | None = None  # (rho_min, rho_max) of the grid's observation region (m)
     faults: Fault = Fault.NONE  # why an invalid patch is invalid, where the camera said (CORRUPT_FRAME)

@@ -2,7 +2,8 @@
 
 Every file comes out 8-bit, as from the other sources: cv2.imread itself keeps the top 8 bits of 16-bit
 PNG/TIFF/JPEG 2000 and 10/12-bit AVIF, and maps a Radiance .hdr's floats by 1.0 -> 255 (saturated); a PFM
-and a floating-point TIFF (floats too, which imread refuses to read as 8-bit) are mapped here the same way. An animated GIF/APNG is one frame: its first.
+and a floating-point TIFF (floats too, which imread refuses to read as 8-bit) are mapped here the same way
+(a float TIFF that holds counts, 0-255, reads white: a fixed scale, as for an .hdr; said once in the log). An animated GIF/APNG is one frame: its first.
 """
 
 from __future__ import annotations
@@ -49,6 +50,7 @@ class ImageFolderSource(Source):
         self._k = 0
         # JPEG decodes straight to luma with IMREAD_GRAYSCALE: no colour conversion for mono8
         self._flag = cv2.IMREAD_GRAYSCALE if encoding == "mono8" else cv2.IMREAD_COLOR
+        self._warned_white = False  # a float image mostly above 1.0: said once
 
     def describe(self) -> str:
         return str(self.path)
@@ -94,6 +96,10 @@ class ImageFolderSource(Source):
             return None if image is None else cv2.imread(str(file), self._flag)
         if image.ndim == 3 and image.shape[2] == 4:  # BGRA: the alpha is not the picture
             image = image[..., :3]
+        if not self._warned_white and np.mean(image >= 1.0) > 0.5:
+            self.log.warning("%s: most of the image is at or above 1.0, white: floats are read with 1.0 as white "
+                             "(as a Radiance .hdr); an image of counts (0-255) reads white", file.name)
+            self._warned_white = True
         image = float_to_8bit(image)
         if image.ndim == 2 and self.encoding == "bgr8":
             return cv2.cvtColor(image, cv2.COLOR_GRAY2BGR)

@@ -61,7 +61,11 @@ Rules (shared/spec/can-alerts.md):
   between two status frames, then UNAVAILABLE with STARTUP while the detector
   warms again, was told only as STARTUP), and STAB_STATE is the period's worst
   (LOST, then INIT, then TRACKING, then STATIC: a parked car's idle shake made
-  it flip STATIC / TRACKING with whichever frame the tick fell on).
+  it flip STATIC / TRACKING with whichever frame the tick fell on). A frame the
+  camera did not give (CORRUPT_FRAME, NO_FRAMES) says so by its own bit: the
+  stabiliser's LOST for it (it had no image, it did not lose track) and the
+  STAB_LOST the detector derives from that are left out. A period whose
+  NLOS_STATUS could not be sent is carried into the next.
 """
 
 from __future__ import annotations
@@ -83,6 +87,7 @@ NOISE_UNKNOWN = "UNKNOWN"  # NOISE value-table entry for "no estimate"
 Transmit = Callable[[can.Message, float], bool]  # (frame, now) -> went out?
 # how much a stabiliser state says is wrong: NLOS_STATUS reports the worst of its period's (module doc)
 _STATE_RANK = {StabState.STATIC: 0, StabState.TRACKING: 1, StabState.INIT: 2, StabState.LOST: 3}
+_NO_IMAGE = Fault.CORRUPT_FRAME | Fault.NO_FRAMES  # the camera gave no usable image: the stabiliser saw nothing
 FRAME_GAPS = 2.5  # the detection timeout is at least this many of the recent frame spacings
 
 
@@ -142,9 +147,10 @@ class CanAlertLogic:
             self._first_stamp = None
         self._det = det
         self._det_arrival = now
-        self._period_faults |= Fault(int(det.faults))
+        self._period_faults |= self._own_faults(det)
         state = StabState(int(det.stab_state))
-        if self._period_state is None or _STATE_RANK[state] > _STATE_RANK[self._period_state]:
+        if not det.faults & _NO_IMAGE and (self._period_state is None
+                                            or _STATE_RANK[state] > _STATE_RANK[self._period_state]):
             self._period_state = state
         if not det.faults & Fault.NO_FRAMES:  # a silent camera's placeholder is not a processed frame
             self._stamps.append(det.stamp)
@@ -166,7 +172,6 @@ class CanAlertLogic:
         _, faults = self.assess(now, STATUS)
         faults |= self._period_faults
         state, pixels, noise = self._health(now)
-        self._period_faults, self._period_state = Fault.NONE, None
         signals: dict[str, float | int | str] = {
             "STAB_STATE": int(state),
             "FRAME_RATE": self._clip(STATUS, "FRAME_RATE", self.frame_rate(now)),
@@ -176,7 +181,8 @@ class CanAlertLogic:
         }
         for bit in Fault:  # single bits only; the DBC has one signal per bit
             signals[f"FAULT_{bit.name}"] = int(bool(faults & bit))
-        self._send(STATUS, signals, now)
+        if self._send(STATUS, signals, now):  # a period not told is told by the next frame
+            self._period_faults, self._period_state = Fault.NONE, None
 
     # ------------------------------------------------------------ state
 
@@ -187,7 +193,7 @@ class CanAlertLogic:
         if det is None:
             faults |= Fault.STARTUP
         else:
-            faults |= Fault(int(det.faults))
+            faults |= self._own_faults(det)
             if self._stale(now):
                 faults |= Fault.NO_FRAMES
             elif self._rate_low(now):
@@ -200,6 +206,12 @@ class CanAlertLogic:
         if faults & Fault.CAN_SEND and level == AlertLevel.CLEAR:  # frames were lost: nothing reassuring
             return AlertLevel.UNAVAILABLE, faults
         return level, faults
+
+    @staticmethod
+    def _own_faults(det: Detection) -> Fault:
+        """The detection's fault bits, but STAB_LOST on a frame the camera did not give (module doc)."""
+        faults = Fault(int(det.faults))
+        return faults & ~Fault.STAB_LOST if faults & _NO_IMAGE else faults
 
     def frame_rate(self, now: float) -> float:
         """Detections per second over the last window (0 once they stopped): over the span of their stamps
