@@ -715,3 +715,28 @@ def test_a_float_image_of_counts_reads_white_and_says_so_once(tmp_path, caplog):
     assert len(out) == 3 and all(f.valid and f.image.min() == 255 for f in out)
     warned = [r for r in caplog.records if "1.0 as white" in r.getMessage()]
     assert len(warned) == 1 and "000.tiff" in warned[0].getMessage()
+
+
+def test_a_tiff_is_decoded_once_its_header_telling_floats_from_integers(tmp_path, monkeypatch):
+    """The first directory's SampleFormat says whether a TIFF holds floats (read as stored, made 8-bit here)
+    or integers (one imread in the source's encoding); a file this cannot parse is read both ways, as before."""
+    from vehicle_nlos.camera import images
+
+    kinds = {"f32.tiff": np.float32, "f64.tif": np.float64, "u16.tiff": np.uint16, "u8.tif": np.uint8}
+    for name, dtype in kinds.items():
+        for channels in (1, 3):
+            path = tmp_path / f"{channels}{name}"
+            assert cv2.imwrite(str(path), np.zeros((H, W, channels) if channels > 1 else (H, W), dtype))
+            assert images.tiff_sample_format(path) == (3 if np.dtype(dtype).kind == "f" else 1), path.name
+    (tmp_path / "junk.tif").write_bytes(b"not a tiff")
+    assert images.tiff_sample_format(tmp_path / "junk.tif") is None
+    calls = []
+    real = cv2.imread
+    monkeypatch.setattr(images.cv2, "imread", lambda *a: calls.append(a[1]) or real(*a))
+    folder = tmp_path / "u16"
+    folder.mkdir()
+    for k in range(3):
+        assert cv2.imwrite(str(folder / f"{k:03d}.tif"), np.full((H, W), 40000, np.uint16))
+    out = read_all(source_class("images")(folder))
+    assert len(out) == 3 and all(f.valid and f.image[0, 0] == 40000 >> 8 for f in out)
+    assert calls == [cv2.IMREAD_GRAYSCALE] * 3  # one decode a frame, no read as stored first

@@ -8,6 +8,7 @@ and a floating-point TIFF (floats too, which imread refuses to read as 8-bit) ar
 
 from __future__ import annotations
 
+import struct
 from collections import Counter
 from pathlib import Path
 
@@ -25,7 +26,7 @@ IMAGE_SUFFIXES = frozenset({".png", ".apng", ".jpg", ".jpeg", ".jpe", ".bmp", ".
                             ".pgm", ".ppm", ".pnm", ".webp", ".jp2", ".j2k", ".avif", ".gif", ".hdr", ".pfm"})
 # read as stored first and, when floats, made 8-bit here: imread's own 8-bit read of a PFM is wrong, of a float
 # TIFF nothing (libtiff: "can not handle images with 32-bit samples"); an integer TIFF is then read by imread
-FLOAT_SUFFIXES = frozenset({".pfm", ".tif", ".tiff"})
+FLOAT_SUFFIXES = frozenset({".pfm", ".tif", ".tiff"})  # a TIFF only when its header says floats
 SIZE_PROBE = 5  # images read at open to find the folder's frame size
 
 
@@ -86,11 +87,12 @@ class ImageFolderSource(Source):
         A PFM, or a TIFF that may hold floats, is read as stored: imread's IMREAD_COLOR truncates a PFM's
         floats to 0 and 1, its IMREAD_GRAYSCALE fails on a colour one, and both fail on a float TIFF. Floats then
         go the way imread takes a Radiance .hdr's, so that all come out alike: to 8-bit colour by 1.0 -> 255,
-        then to grey. Anything else (an integer TIFF) is read again by imread in the source's encoding, which
-        also turns it as its EXIF orientation says (a read as stored does not).
+        then to grey. An integer TIFF (its first directory's SampleFormat, `tiff_sample_format`) is read by imread
+        in the source's encoding, which also turns it as its EXIF orientation says (a read as stored does not).
         """
-        if file.suffix.lower() not in FLOAT_SUFFIXES:
-            return cv2.imread(str(file), self._flag)
+        suffix = file.suffix.lower()
+        if suffix not in FLOAT_SUFFIXES or (suffix != ".pfm" and tiff_sample_format(file) not in (None, 3)):
+            return cv2.imread(str(file), self._flag)  # not floats (a TIFF's header says so): one decode
         image = cv2.imread(str(file), cv2.IMREAD_UNCHANGED)
         if image is None or image.dtype.kind != "f":  # not floats: imread reads it by its content
             return None if image is None else cv2.imread(str(file), self._flag)
@@ -110,6 +112,40 @@ class ImageFolderSource(Source):
     def _close(self) -> None:
         self._files = []
         self._probed = {}
+
+
+def tiff_sample_format(path: Path) -> int | None:
+    """The SampleFormat of a TIFF's first image (1 unsigned, 2 signed integers, 3 floats; 1 when the tag is
+    absent, as the TIFF 6 standard says), from its header; None if ``path`` is not a TIFF this can parse."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(16)
+            order = {b"II": "<", b"MM": ">"}.get(head[:2])
+            if order is None or len(head) < 8:
+                return None
+            magic = struct.unpack(order + "H", head[2:4])[0]
+            if magic == 42:  # classic TIFF: 2-byte count, 12-byte entries with a 4-byte value field
+                count_fmt, entry, value_at, offset = "H", "HHI", 8, struct.unpack(order + "I", head[4:8])[0]
+            elif magic == 43 and len(head) == 16:  # BigTIFF: 8-byte count, 20-byte entries with an 8-byte value
+                count_fmt, entry, value_at, offset = "Q", "HHQ", 12, struct.unpack(order + "Q", head[8:16])[0]
+            else:
+                return None
+            f.seek(offset)
+            size = struct.calcsize(order + count_fmt)
+            (n,) = struct.unpack(order + count_fmt, f.read(size))
+            width = value_at + (4 if magic == 42 else 8)
+            table = f.read(n * width)
+            for i in range(min(n, len(table) // width)):
+                e = table[i * width:(i + 1) * width]
+                tag, kind, count = struct.unpack(order + entry, e[:value_at])
+                if tag == 339 and kind == 3 and count >= 1:  # SampleFormat, SHORTs, one per channel: the first
+                    if 2 * count > width - value_at:  # more than the entry holds: the field is where they are
+                        f.seek(struct.unpack(order + ("I" if magic == 42 else "Q"), e[value_at:])[0])
+                        return struct.unpack(order + "H", f.read(2))[0]
+                    return struct.unpack(order + "H", e[value_at:value_at + 2])[0]
+            return 1
+    except (OSError, struct.error):
+        return None
 
 
 def image_files(folder: Path) -> list[Path]:
