@@ -24,9 +24,9 @@ from vehicle_nlos.errors import SourceError
 # variable says otherwise).
 IMAGE_SUFFIXES = frozenset({".png", ".apng", ".jpg", ".jpeg", ".jpe", ".bmp", ".dib", ".tif", ".tiff", ".pbm",
                             ".pgm", ".ppm", ".pnm", ".webp", ".jp2", ".j2k", ".avif", ".gif", ".hdr", ".pfm"})
-# read as stored first and, when floats, made 8-bit here: imread's own 8-bit read of a PFM is wrong, of a float
-# TIFF nothing (libtiff: "can not handle images with 32-bit samples"); an integer TIFF is then read by imread
-FLOAT_SUFFIXES = frozenset({".pfm", ".tif", ".tiff"})  # a TIFF only when its header says floats
+# read as stored and, when floats, made 8-bit here: imread's own 8-bit read of a PFM is wrong, of a float TIFF
+# nothing (libtiff: "can not handle images with 32-bit samples"); a TIFF only when its header says floats
+FLOAT_SUFFIXES = frozenset({".pfm", ".tif", ".tiff"})
 SIZE_PROBE = 5  # images read at open to find the folder's frame size
 
 
