@@ -419,12 +419,15 @@ def test_depthai_replay_slow_consumer_newest_frame_wins(replay_video):
 # ---------------------------------------------------------------- DepthAI (fake SDK at the boundary)
 
 class FakeDai:
-    """The slice of the depthai module the source uses, recording what it is asked."""
+    """The slice of the depthai module the source uses, recording what it is asked. As the real SDK (3.12,
+    checked against it): a board socket the device does not have makes ``Camera.build`` raise RuntimeError,
+    ``setManualFocus`` outside 0..255 raises TypeError, and the device has ``close`` and
+    ``setMaxReconnectionAttempts``; ``sockets``: the device's."""
 
     class QueueException(Exception):
         pass
 
-    def __init__(self, frames=(), attached=True):
+    def __init__(self, frames=(), attached=True, sockets=("CAM_A", "CAM_B")):
         self.calls: list[tuple] = []
         self.attached = attached
         self.quiet = False
@@ -438,14 +441,25 @@ class FakeDai:
                 self.name = name
                 self.protocol = "X_LINK_TCP_IP" if name.count(".") == 3 else "X_LINK_ANY_PROTOCOL"
 
-        def device(info=None):
-            if not fake.attached:
-                raise RuntimeError("No available devices")
-            fake.calls.append(("Device", getattr(info, "name", None)))
-            fake.calls.append(("protocol", getattr(info, "protocol", None)))
-            return "device"
+        class Device:
+            def __init__(self, info=None):
+                if not fake.attached:
+                    raise RuntimeError("No available devices")
+                fake.calls.append(("Device", getattr(info, "name", None)))
+                fake.calls.append(("protocol", getattr(info, "protocol", None)))
+
+            def setMaxReconnectionAttempts(self, n):
+                fake.calls.append(("setMaxReconnectionAttempts", n))
+
+            def close(self):
+                fake.calls.append(("close",))
 
         class Control:
+            def setManualFocus(self, position):
+                if not 0 <= position <= 255:  # the real binding takes a uint8
+                    raise TypeError("setManualFocus(): incompatible function arguments")
+                fake.calls.append(("setManualFocus", position))
+
             def __getattr__(self, name):
                 return lambda *a: fake.calls.append((name, *a))
 
@@ -467,6 +481,8 @@ class FakeDai:
 
             def build(self, socket):
                 fake.calls.append(("build", socket))
+                if socket not in sockets:
+                    raise RuntimeError("Camera socket not found on the connected device")
                 return self
 
             def requestOutput(self, size, type, fps):
@@ -490,10 +506,10 @@ class FakeDai:
                 return fake.running
 
         Type = SimpleNamespace(NV12="NV12", BGR888i="BGR888i", GRAY8="GRAY8")
-        self.DeviceInfo, self.Device, self.Pipeline = DeviceInfo, device, Pipeline
+        self.DeviceInfo, self.Device, self.Pipeline = DeviceInfo, Device, Pipeline
         self.ImgFrame = SimpleNamespace(Type=Type)
         self.node = SimpleNamespace(Camera=Camera)
-        self.CameraBoardSocket = SimpleNamespace(CAM_A="CAM_A", CAM_B="CAM_B")
+        self.CameraBoardSocket = SimpleNamespace(**{f"CAM_{c}": f"CAM_{c}" for c in "ABCDEFGHIJ"})
         self.CameraControl = SimpleNamespace(AutoWhiteBalanceMode=SimpleNamespace(AUTO="AWB_AUTO"),
                                              AutoFocusMode=SimpleNamespace(AUTO="AF_AUTO"))
         self.XLinkProtocol = SimpleNamespace(X_LINK_USB_VSC="X_LINK_USB_VSC")
@@ -573,3 +589,28 @@ def test_depthai_auto_modes_and_missing_device():
         source_class("depthai")(sdk=usb).open()  # not "check the cable": the device may well be there
     with pytest.raises(SourceError, match="unknown board socket 'CAM_Z'"):
         source_class("depthai")(board_socket="CAM_Z", sdk=FakeDai()).open()
+
+
+def test_depthai_camera_set_up_failures_close_the_device_and_say_what():
+    """A board socket this OAK does not have (the SDK's RuntimeError from Camera.build) is a SourceError
+    naming it, and the device is closed (left open, the next attempt found it taken); a lens position the
+    SDK cannot take (setManualFocus: 0..255) and an IPv6 address (the SDK searches every protocol for one,
+    broadcasting) are refused at construction; the SDK's own reconnection is off (camera_ingest's is used)."""
+    from vehicle_nlos.camera.oak import is_ip
+
+    sdk = FakeDai(sockets=("CAM_A",))
+    src = source_class("depthai")(board_socket="CAM_C", sdk=sdk)
+    with pytest.raises(SourceError, match=r"could not be set up on CAM_C: Camera socket not found"):
+        src.open()
+    assert ("close",) in sdk.calls and not src.is_open
+    with pytest.raises(SourceError, match=r"lens_position 300: expected -1 .* 0\.\.255"):
+        source_class("depthai")(lens_position=300, sdk=FakeDai())
+    sdk = FakeDai()
+    src = source_class("depthai")(lens_position=255, sdk=sdk)
+    src.open()
+    assert ("setManualFocus", 255) in sdk.calls and ("setMaxReconnectionAttempts", 0) in sdk.calls
+    src.close()
+    assert ("close",) in sdk.calls
+    assert is_ip("192.168.1.44") and not is_ip("fe80::1") and not is_ip("18443010D1B0C81200")
+    with pytest.raises(SourceError, match="IPv6 address is not supported"):
+        source_class("depthai")("fe80::1", sdk=FakeDai())

@@ -43,10 +43,14 @@ SAFE_ENV = {"DEPTHAI_TELEMETRY": "0", "DEPTHAI_CRASHDUMP": "0", "DEPTHAI_ZOO_INT
             "DEPTHAI_DISABLE_FEEDBACK": "1"}
 
 
+LENS_POSITIONS = (0, 255)  # CameraControl.setManualFocus's range (far .. near); it raises TypeError outside
+
+
 def is_ip(device: str) -> bool:
+    """An IPv4 address (a PoE OAK). Not IPv6: the SDK takes one for a device id and searches every protocol,
+    broadcasting on the network (seen: 17 UDP broadcasts for "fe80::1")."""
     try:
-        ipaddress.ip_address(device)
-        return True
+        return isinstance(ipaddress.ip_address(device), ipaddress.IPv4Address)
     except ValueError:
         return False
 
@@ -75,6 +79,13 @@ class DepthAISource(Source):
                  white_balance_k: int = 5000, lens_position: int = -1, replay: str | Path = "",
                  timeout_s: float = 1.0, sdk: ModuleType | None = None) -> None:
         super().__init__(encoding=encoding)
+        lo, hi = LENS_POSITIONS
+        if lens_position > hi:
+            raise SourceError(f"depthai: lens_position {lens_position}: expected -1 (focus once, then hold) or "
+                              f"{lo}..{hi} (far..near)")
+        if ":" in device and not is_ip(device):
+            raise SourceError(f"depthai: device {device!r}: an IPv6 address is not supported (the SDK would "
+                              "search every protocol for it, broadcasting on the network); give the IPv4 address")
         self.device = device
         self.width, self.height, self.fps, self.board_socket = width, height, fps, board_socket
         self.auto_exposure, self.exposure_us, self.iso = auto_exposure, exposure_us, iso
@@ -113,8 +124,15 @@ class DepthAISource(Source):
             output = node.out
         else:
             self._device = self._connect(dai)
-            pipeline = dai.Pipeline(self._device)
-            output = self._build_camera(dai, pipeline, frame_type)
+            try:
+                pipeline = dai.Pipeline(self._device)
+                output = self._build_camera(dai, pipeline, frame_type)
+            except Exception as exc:  # the device is open: close it, or the next open finds it taken
+                self._close()
+                if isinstance(exc, SourceError):
+                    raise
+                raise SourceError(f"{self.describe()}: the camera could not be set up on {self.board_socket}: "
+                                  f"{exc}") from None
         self._queue = output.createOutputQueue(maxSize=1, blocking=False)
         try:
             pipeline.start()
@@ -125,14 +143,17 @@ class DepthAISource(Source):
         self._last_seq = -1
 
     def _connect(self, dai: ModuleType):
-        """The device by MxID / serial / IP, or the first one; a clear error when there is none."""
+        """The device by MxID / serial / IP, or the first one; a clear error when there is none. The SDK's own
+        reconnection is turned off: camera_ingest reconnects (with its back-off, saying so), and the SDK's
+        would hold the queue for 10 s an attempt and restart the sequence numbers behind its back."""
         try:
             if not self.device:
-                return dai.Device()
-            info = dai.DeviceInfo(self.device)
-            if not is_ip(self.device):  # an MxID keeps ANY_PROTOCOL, whose search broadcasts UDP on the network
-                info.protocol = dai.XLinkProtocol.X_LINK_USB_VSC
-            return dai.Device(info)
+                device = dai.Device()
+            else:
+                info = dai.DeviceInfo(self.device)
+                if not is_ip(self.device):  # an MxID keeps ANY_PROTOCOL, whose search broadcasts UDP on the network
+                    info.protocol = dai.XLinkProtocol.X_LINK_USB_VSC
+                device = dai.Device(info)
         except RuntimeError as exc:
             if re.search(r"status (9|12)\b", str(exc)):  # X_LINK_INSUFFICIENT_PERMISSIONS, X_LINK_INIT_USB_ERROR
                 raise SourceError(f"depthai: USB could not be opened: install Luxonis' udev rules, or, in a "
@@ -140,6 +161,8 @@ class DepthAISource(Source):
             which = f"with id or address {self.device!r}" if self.device else "(USB)"
             raise SourceError(f"depthai: no DepthAI device is attached {which}; check the cable / "
                               f"network, or use source 'video' for a file (SDK said: {exc})") from None
+        device.setMaxReconnectionAttempts(0)
+        return device
 
     def _build_camera(self, dai: ModuleType, pipeline, frame_type):
         try:
