@@ -396,8 +396,8 @@ def test_depthai_replay_video_runs_without_a_device(replay_video):
             assert abs(frame.stamp - time.monotonic()) < 5.0  # host steady clock, like CLOCK_MONOTONIC
     assert len(got) >= 20 and all(f.valid for f in got)
     assert got[0].image.shape == (H, W) and got[0].image.dtype == np.uint8
-    for f in got:  # the NV12 Y plane: limited-range luma of the grey frame (after H.264 and DepthAI's
-        assert abs(f.image.mean() - (16 + (20 + 6 * f.seq) * 219 / 255)) < 4.0  # own re-conversion)
+    for f in got:  # the NV12 Y plane of a limited-range file, stretched to full range: the grey frame's own
+        assert abs(f.image.mean() - (20 + 6 * f.seq)) < 4.0  # levels, as the video source reads the same file
     assert all(b.stamp > a.stamp for a, b in zip(got, got[1:]))
 
 

@@ -13,7 +13,10 @@ the dropped frames. A closed queue means the device is gone (`DeviceLost`).
 
 ``replay=PATH`` needs no device: a host-only pipeline (``dai.Pipeline(False)``)
 with a ``ReplayVideo`` node feeds the same queue and conversion code (camera
-controls do not apply then).
+controls do not apply then). A replayed file's limited-range luma is stretched
+to 0-255 for mono8, as the video source stretches it, so the same file reads
+the same through both; a live OAK's NV12 is taken as the device gives it (its
+range is not in the SDK's frames or docs).
 
 The environment of DESIGN.md is set before depthai is first imported: no
 telemetry, no crash dumps, no model-zoo internet check, and USB only unless
@@ -34,6 +37,7 @@ import cv2
 import numpy as np
 
 from vehicle_nlos.camera.base import DeviceLost, Frame, Source
+from vehicle_nlos.camera.video import LIMITED_TO_FULL, file_is_limited_range
 from vehicle_nlos.errors import SourceError
 
 # no telemetry, crash reports, model-zoo checks, startup notifications or feedback uploads: the library
@@ -99,6 +103,7 @@ class DepthAISource(Source):
         self._device = None
         self._queue = None
         self._last_seq = -1
+        self._stretch = False  # mono8 of a limited-range replay file: stretched to full range
         self.live = self.replay is None  # a replay ends with its file
 
     def describe(self) -> str:
@@ -115,6 +120,7 @@ class DepthAISource(Source):
         if self.replay is not None:
             if not self.replay.is_file():
                 raise SourceError(f"depthai: no such replay video {self.replay}")
+            self._stretch = self.encoding == "mono8" and bool(file_is_limited_range(self.replay))
             pipeline = dai.Pipeline(False)  # host only: no device
             node = pipeline.create(dai.node.ReplayVideo)
             node.setReplayVideoFile(self.replay)
@@ -223,7 +229,8 @@ class DepthAISource(Source):
         if self.encoding == "mono8" and kind in (dai.ImgFrame.Type.NV12, dai.ImgFrame.Type.GRAY8):
             stride = msg.getStride() or w
             data = np.asarray(msg.getData(), dtype=np.uint8)
-            return np.ascontiguousarray(data[: h * stride].reshape(h, stride)[:, :w])
+            plane = np.ascontiguousarray(data[: h * stride].reshape(h, stride)[:, :w])
+            return cv2.LUT(plane, LIMITED_TO_FULL) if self._stretch else plane
         img = msg.getCvFrame()
         if self.encoding == "mono8":
             return cv2.cvtColor(img, cv2.COLOR_BGR2GRAY) if img.ndim == 3 else img

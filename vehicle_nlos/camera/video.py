@@ -54,6 +54,21 @@ def limited_range(pix_fmt: str, color_range: int) -> bool:
     return pix_fmt != "gray" and not pix_fmt.startswith("yuvj") and color_range != _FULL_RANGE
 
 
+def file_is_limited_range(path: str | Path) -> bool | None:
+    """Whether the first video stream of ``path`` stores a limited-range Y plane (`limited_range` of its
+    codec's pixel format and colour range); None if PyAV cannot tell (not a video it opens)."""
+    import av
+
+    try:
+        with av.open(str(path)) as container:
+            if not container.streams.video:
+                return None
+            ctx = container.streams.video[0].codec_context
+            return limited_range(ctx.pix_fmt or "", int(ctx.color_range or 0))
+    except av.error.FFmpegError:
+        return None
+
+
 class VideoSource(Source):
     """A video file (mp4, mkv, avi, ...) decoded frame by frame."""
 
