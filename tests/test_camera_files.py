@@ -372,27 +372,66 @@ def test_bag_gap_is_dropped_and_bad_message_is_invalid(tmp_path, frames):
     assert np.array_equal(out[5].image, frames[7])
 
 
-def test_a_bag_stamp_out_of_order_does_not_run_drive_time_back(tmp_path, frames):
-    """Header stamps of a publisher that sent frames 4 and 5 out of order: stamps stay increasing
-    (time ran back in alerts.csv, which reads as a new drive downstream)."""
+def _stamped_bag(path, frames, items):
+    """A rosbag2 bag of /cam images: ``items`` are (log time ns, header stamp ns or 0, frame index, damage)."""
     from rosbags.rosbag2 import Writer
     from rosbags.typesys import Stores, get_typestore
 
     store = get_typestore(Stores.ROS2_HUMBLE)
     T = store.types
-    path = tmp_path / "jumbled"
     with Writer(path, version=9) as w:
         conn = w.add_connection("/cam", "sensor_msgs/msg/Image", typestore=store)
-        for i, k in enumerate([0, 1, 2, 3, 5, 4, 6, 7]):
-            ns = 5_000_000_000 + int(k * 1e9 / FPS)
+        for log_ns, ns, k, damage in items:
             header = T["std_msgs/msg/Header"](stamp=T["builtin_interfaces/msg/Time"](sec=ns // 10**9,
                                               nanosec=ns % 10**9), frame_id="cam")
             msg = T["sensor_msgs/msg/Image"](header=header, height=H, width=W, encoding="bgr8", is_bigendian=0,
                                              step=W * 3, data=frames[k].reshape(-1))
-            w.write(conn, 5_000_000_000 + int(i * 1e9 / FPS), store.serialize_cdr(msg, "sensor_msgs/msg/Image"))
-    out = read_all(source_for_path(path, topic="/cam", fps=FPS, encoding="bgr8"))
-    stamps = [f.stamp for f in out]
-    assert len(out) == 8 and all(b > a for a, b in zip(stamps, stamps[1:]))
+            raw = store.serialize_cdr(msg, "sensor_msgs/msg/Image")
+            w.write(conn, log_ns, raw[:7] if damage else raw)
+    return path
+
+
+def test_a_bag_stamp_out_of_order_is_put_back_in_order_and_is_no_drop(tmp_path, frames):
+    """Header stamps of a publisher that sent frames 4 and 5 out of order: the frames come in stamp order,
+    their numbers 0..7 with no drop (the swap was a false drop that shifted every later frame number), and
+    stamps stay increasing (time ran back in alerts.csv, which reads as a new drive downstream)."""
+    items = [(5 * 10**9 + int(i * 1e9 / FPS), 5 * 10**9 + int(k * 1e9 / FPS), k, False)
+             for i, k in enumerate([0, 1, 2, 3, 5, 4, 6, 7])]
+    out = read_all(source_for_path(_stamped_bag(tmp_path / "jumbled", frames, items), topic="/cam", fps=FPS,
+                                   encoding="bgr8"))
+    assert [f.seq for f in out] == list(range(8)) and sum(f.dropped for f in out) == 0
+    assert all(np.array_equal(f.image, frames[k]) for f, k in zip(out, range(8)))
+    assert [f.stamp for f in out] == pytest.approx([k / FPS for k in range(8)], abs=1e-6)
+
+
+@pytest.mark.parametrize("case", ["zero_first", "undecodable"])
+def test_a_bag_keeps_one_clock_when_a_message_has_no_header_stamp(tmp_path, frames, case):
+    """Sim-time header stamps (from 100 s) and wall-clock log times (an epoch): a first frame stamped 0 (a
+    driver not yet stamping) or an undecodable message is placed by log time moved onto header time. Mixing
+    the clocks pinned every frame at 0 s, or put the rest 1.7e9 s on with as many dropped frames."""
+    wall, sim = 1_700_000_000 * 10**9, 100 * 10**9
+    period = int(1e9 / FPS)
+    items = [(wall + k * period + 3_000_000, 0 if (case == "zero_first" and k == 0) else sim + k * period, k,
+              case == "undecodable" and k == 2) for k in range(6)]
+    out = read_all(source_for_path(_stamped_bag(tmp_path / case, frames, items), topic="/cam", fps=FPS,
+                                   encoding="bgr8"))
+    assert [f.seq for f in out] == list(range(6)) and sum(f.dropped for f in out) == 0
+    assert [f.stamp for f in out] == pytest.approx([k / FPS for k in range(6)], abs=1e-3)
+    assert [f.valid for f in out] == [case != "undecodable" or k != 2 for k in range(6)]
+
+
+def test_a_bag_damaged_in_the_middle_ends_with_an_invalid_frame(tmp_path, frames):
+    """A damaged page of a rosbag2 sqlite3 bag (the storage library's own error, not one rosbags wraps): the
+    frames before it, then one invalid frame saying the bag is unreadable from there (the error reached the
+    caller)."""
+    path = write_bag(tmp_path / "dmg", frames[:20], FPS, storage="sqlite3")
+    db = next(path.glob("*.db3"))
+    raw = bytearray(db.read_bytes())
+    raw[len(raw) // 2:len(raw) // 2 + 4096] = b"\xff" * 4096
+    db.write_bytes(bytes(raw))
+    out = read_all(source_for_path(path, topic="/camera/image_raw", fps=FPS, encoding="bgr8"))
+    assert out and not out[-1].valid and "unreadable from here on" in out[-1].error
+    assert all(f.valid for f in out[:-1]) and len(out) < 20
 
 
 def _image_msg(encoding: str, data: np.ndarray, step: int | None = None, bigendian: int = 0):

@@ -4,11 +4,18 @@ mcap reader and rosbags' ROS 1 deserialiser.
 
 The image topic carries ``sensor_msgs/Image`` (the common encodings below) or
 ``sensor_msgs/CompressedImage`` (anything OpenCV's imdecode reads). Stamps are
-the message headers' (the bag's log time if a header stamp is zero), shifted
-so that the first frame is at 0 s (a stamp behind the frame before it is taken
-as just after it: drive time never runs back); a gap of more than 1.5 nominal
-periods counts as dropped frames. A message that cannot be decoded is an invalid
-frame, not the end of the bag.
+the message headers', shifted so that the first frame is at 0 s. One clock: a
+message without a usable header stamp (zero, or undecodable) is placed by the
+bag's log time plus the latest header-minus-log offset (before any header is
+seen, by log time, moved onto header time when the first comes): mixing the two
+clocks pinned a sim-time drive at 0 s, or an epoch 1.7e9 s away. Messages are
+put in stamp order within a window of `REORDER` (a publisher's out-of-order
+frame was a false drop that shifted every later frame number); a stamp still
+behind the frame before is taken as just after it (drive time never runs back);
+a gap of more than 1.5 nominal periods counts as dropped frames. A message that
+cannot be decoded is an invalid frame, not the end of the bag; a bag that cannot
+be read further (a damaged chunk or page: the storage libraries' own errors)
+ends with one invalid frame saying so.
 
 The kind of bag is told from the path as drive-format.md does, in any case
 (``X.BAG``, ``X.MCAP``, ``X.DB3``): a folder is a rosbag2 folder whatever its
@@ -27,6 +34,7 @@ import numpy as np
 from vehicle_nlos.camera.base import Frame, Source
 from vehicle_nlos.errors import SourceError
 
+REORDER = 8  # messages held to put the stream in header-stamp order
 IMAGE = "sensor_msgs/msg/Image"
 COMPRESSED = "sensor_msgs/msg/CompressedImage"
 
@@ -152,6 +160,14 @@ class _BagPath(type(Path())):
         return "" if self.is_dir() else super().suffix.lower()
 
 
+class _Unreadable(str):
+    """The error of a bag that cannot be read further: its last frame's."""
+
+
+class _Rebase(int):
+    """Nanoseconds that move the frames placed by log time onto header time."""
+
+
 def _ros2_name(ros1_name: str) -> str:
     """sensor_msgs/Image -> sensor_msgs/msg/Image, the typestores' names."""
     package, _, name = ros1_name.partition("/")
@@ -178,7 +194,7 @@ class BagSource(Source):
         return f"{self.path}:{self.topic}"
 
     def _open(self) -> None:
-        from rosbags.highlevel import AnyReader, AnyReaderError
+        from rosbags.highlevel import AnyReader
         from rosbags.typesys import Stores, get_typestore
 
         if not self.path.exists():
@@ -191,8 +207,8 @@ class BagSource(Source):
             else:
                 reader = AnyReader([path], default_typestore=store)
                 reader.open()
-        except (AnyReaderError, FileNotFoundError, OSError, ValueError, KeyError) as exc:
-            raise SourceError(f"{self.path}: not a readable bag: {exc}") from None
+        except Exception as exc:  # noqa: BLE001 - the storage libraries raise their own (McapError, ZstdError, ...)
+            raise SourceError(f"{self.path}: not a readable bag: {type(exc).__name__}: {exc}") from None
         conns = [c for c in reader.connections if c.topic == self.topic]
         if not conns:
             images = sorted({c.topic for c in reader.connections if c.msgtype in (IMAGE, COMPRESSED)})
@@ -208,38 +224,78 @@ class BagSource(Source):
         self._frames = self._iter(reader, conns)
 
     def _iter(self, reader, conns) -> Iterator[Frame]:
-        from rosbags.highlevel import AnyReaderError
-
+        """The frames of the topic's messages, on one clock, in stamp order (module doc)."""
         t0: int | None = None  # integer nanoseconds: epoch stamps as floats lose microseconds
         last: int | None = None
         seq = -1
         period_ns = 1e9 / self.fps if self.fps else None
+        for t, image, error in self._ordered(reader, conns):
+            if isinstance(error, _Rebase):  # log time's frames so far, moved onto header time
+                t0, last = (None if t0 is None else t0 + error), (None if last is None else last + error)
+                continue
+            if isinstance(error, _Unreadable):
+                after = (last - t0 if last is not None else 0) + (period_ns or 1.0)
+                yield Frame(None, after * 1e-9, seq + 1, 0, str(error))
+                return
+            if t0 is None:
+                t0 = t
+            if last is not None and t <= last:  # still behind the frame before: just after it
+                t = last + 1
+            dropped = 0
+            if period_ns and last is not None and t - last > 1.5 * period_ns:
+                dropped = round((t - last) / period_ns) - 1
+            seq += 1 + dropped
+            last = t
+            yield Frame(image, (t - t0) * 1e-9, seq, dropped, error)
+
+    def _ordered(self, reader, conns) -> Iterator[tuple[int, np.ndarray | None, object]]:
+        """``(t ns, image, error)`` per message, on header time, within `REORDER` messages in t order. Two
+        markers in the error's place: `_Rebase` (the first header stamp came after frames placed by log
+        time were given out: the shift onto header time) and `_Unreadable` (the rest of the bag, last)."""
+        import heapq
+
+        held: list[tuple[int, int, np.ndarray | None, str | None]] = []
+        offset: int | None = None  # header ns - log ns of the latest message that had a header stamp
+        given = 0  # items given out
+        k = 0
         try:
             for conn, log_ns, raw in reader.messages(connections=conns):
-                seq += 1
                 image = error = None
-                t = log_ns
+                header_ns = None
                 try:
                     msg = reader.deserialize(raw, conn.msgtype)
                     stamp = msg.header.stamp
                     if stamp.sec or stamp.nanosec:
-                        t = stamp.sec * 1_000_000_000 + stamp.nanosec
-                    image = (decode_compressed if conn.msgtype == COMPRESSED else decode_image)(
-                        msg, self.encoding)
-                except (AnyReaderError, ValueError, cv2.error, AttributeError) as exc:
-                    error = f"undecodable message: {exc}"
-                t0 = t if t0 is None else t0
-                if last is not None and t <= last:  # a header stamp behind the frame before (published out of
-                    t = last + 1  # order): just after it, so that drive time never runs back
-                dropped = 0
-                if period_ns and last is not None and t - last > 1.5 * period_ns:
-                    dropped = round((t - last) / period_ns) - 1
-                    seq += dropped
-                last = t
-                yield Frame(image, (t - t0) * 1e-9, seq, dropped, error)
-        except (AnyReaderError, OSError, ValueError, KeyError) as exc:
-            after = ((last or 0) - (t0 or 0) + (period_ns or 1.0)) * 1e-9
-            yield Frame(None, after, seq + 1, 0, f"bag unreadable from here on: {exc}")
+                        header_ns = stamp.sec * 1_000_000_000 + stamp.nanosec
+                    image = (decode_compressed if conn.msgtype == COMPRESSED else decode_image)(msg, self.encoding)
+                except Exception as exc:  # noqa: BLE001 - a damaged message (SerdeError, cv2.error, ...) is one frame
+                    error = f"undecodable message: {type(exc).__name__}: {exc}"
+                if header_ns is not None:
+                    if offset is None and k:  # the first header after log-time ones: move those onto header time
+                        shift = header_ns - log_ns
+                        held = [(t + shift, i, im, e) for t, i, im, e in held]
+                        heapq.heapify(held)
+                        if given:
+                            yield 0, None, _Rebase(shift)
+                    offset = header_ns - log_ns
+                    t = header_ns
+                else:
+                    t = log_ns + (offset or 0)
+                heapq.heappush(held, (t, k, image, error))
+                k += 1
+                if len(held) > REORDER:
+                    t, _, image, error = heapq.heappop(held)
+                    given += 1
+                    yield t, image, error
+        except Exception as exc:  # noqa: BLE001 - lz4 / zstd / sqlite / mcap errors of a damaged bag
+            while held:
+                t, _, image, error = heapq.heappop(held)
+                yield t, image, error
+            yield 0, None, _Unreadable(f"bag unreadable from here on: {type(exc).__name__}: {exc}")
+            return
+        while held:
+            t, _, image, error = heapq.heappop(held)
+            yield t, image, error
 
     def _read(self) -> Frame | None:
         assert self._frames is not None
