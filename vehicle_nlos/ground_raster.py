@@ -145,6 +145,13 @@ NOISE_GAIN_SHARE = 1 / 16  # share of the cells whose texels measure the noise g
 _NOISE_SEED = 20261218  # the white noise image of the noise gain: the same every run
 
 
+def _rows(values: np.ndarray, offset: float = 0.0) -> np.ndarray:
+    """float32 ``values - offset`` in rows of `_ROW` (zero-padded), as cv2.remap takes maps."""
+    m = np.zeros(-(-values.size // _ROW) * _ROW, np.float32)
+    np.subtract(values, np.float32(offset), out=m[:values.size])
+    return m.reshape(-1, _ROW)
+
+
 @dataclass(slots=True)
 class TexelMaps:
     """Where the texels fall in the image for one homography: `GroundRaster.compute_maps` makes them,
@@ -188,8 +195,9 @@ class GroundRaster(GroundSampler):
     _Y: np.ndarray = field(init=False, repr=False)  # (T,) ground Y
     _cells: np.ndarray = field(init=False, repr=False)  # (T,) intp cell of each texel
     _all: tuple[np.ndarray, np.ndarray] = field(init=False, repr=False)  # texels per cell and 1 / that, all in view
-    # the noise gain's texels: X, Y, their cell numbered among the measuring cells, and those cells' flat indices
-    _gain: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] = field(init=False, repr=False)
+    # the noise gain's texels (indices into _X), their cell numbered among the measuring cells, and those cells'
+    # flat indices
+    _gain: tuple[np.ndarray, np.ndarray, np.ndarray] = field(init=False, repr=False)
     _noise: np.ndarray = field(init=False, repr=False)  # (h, w) float32 white noise of variance 1
     _texels: TexelMaps | None = field(init=False, default=None, repr=False)
 
@@ -215,7 +223,7 @@ class GroundRaster(GroundSampler):
         rng = np.random.default_rng(_NOISE_SEED)
         share = np.flatnonzero((rng.random(self.grid.n_psi * self.grid.n_rho) < NOISE_GAIN_SHARE)[self._cells])
         cells, local = np.unique(self._cells[share], return_inverse=True)
-        self._gain = (self._X[share], self._Y[share], local, cells)
+        self._gain = (share, local, cells)
         self._noise = rng.standard_normal(self.image_shape[:2], dtype=np.float32)
 
     def _choose_grid(self, areas: np.ndarray | None = None) -> PolarGrid:
@@ -284,11 +292,11 @@ class GroundRaster(GroundSampler):
             v = (G[1, 0] * X + G[1, 1] * Y + G[1, 2]) / wt
         front = front_sign(H, self.image_shape)
         box = u.min(), u.max(), v.min(), v.max()  # NaN (a texel on the horizon) fails every test below
+        all_u, all_v, seen = u, v, None  # every texel's position, and which are in view (None: all)
         if (wt.min() > 0 if front > 0 else wt.max() < 0) and box[0] >= 0 and box[1] <= w - 1 and box[2] >= 0 \
                 and box[3] <= h - 1:  # the whole region in view: no mask, no gather, no count
-            cell, (texels, inv), whole = self._cells, self._all, True
+            cell, (texels, inv) = self._cells, self._all
         else:
-            whole = False
             seen = (np.sign(wt) == front) & (u >= 0) & (u <= w - 1) & (v >= 0) & (v <= h - 1)
             idx = np.flatnonzero(seen)
             u, v, wt, cell = u.take(idx), v.take(idx), wt.take(idx), self._cells.take(idx)  # take: 2/3 of a[idx]'s time
@@ -309,39 +317,24 @@ class GroundRaster(GroundSampler):
         sampled = np.bincount(cell, weights=np.minimum(covered, TEXEL_MAX_PIXELS), minlength=texels.size)
         # a cell with texels has a weight of at least 1; one without has none (its sum is 0)
         counts = np.maximum(np.rint(sampled), texels > 0).astype(np.int32).reshape(self.grid.shape)
-        gain = self._noise_gain(G, front, counts, whole)
-        maps = []
-        for c, o in ((u, u0), (v, v0)):
-            m = np.zeros(-(-n // _ROW) * _ROW, np.float32)
-            np.subtract(c, np.float32(o), out=m[:n])
-            maps.append(m.reshape(-1, _ROW))
-        return TexelMaps(H=H.copy(), map_u=maps[0], map_v=maps[1], crop=(v0, v1, u0, u1), n=int(n),
+        gain = self._noise_gain(all_u, all_v, seen, counts)
+        return TexelMaps(H=H.copy(), map_u=_rows(u, u0), map_v=_rows(v, v0), crop=(v0, v1, u0, u1), n=int(n),
                        cell=cell, inv_texels=inv, counts=counts, n_pixels=int(round(float(covered.sum()))),
                        noise_gain=gain)
 
-    def _noise_gain(self, G: np.ndarray, front: float, counts: np.ndarray, whole: bool) -> float:
+    def _noise_gain(self, u: np.ndarray, v: np.ndarray, seen: np.ndarray | None, counts: np.ndarray) -> float:
         """Median over the measuring share of the cells in view of weight x (cell mean of the unit white noise
-        image)^2, per chi-square(1) median; their texels placed by ``G`` (ground to image, float32, as
-        `compute_maps` places every texel: the same texels are in view; ``whole``: all are) and ``counts`` the
-        cells' weights. NaN with fewer than 16 such cells in view."""
-        X, Y, cell, flat = self._gain
-        h, w = self.image_shape
-        wt = G[2, 0] * X + G[2, 1] * Y + G[2, 2]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            u = (G[0, 0] * X + G[0, 1] * Y + G[0, 2]) / wt
-            v = (G[1, 0] * X + G[1, 1] * Y + G[1, 2]) / wt
-        if not whole:
-            seen = np.flatnonzero((np.sign(wt) == front) & (u >= 0) & (u <= w - 1) & (v >= 0) & (v <= h - 1))
-            u, v, cell = u.take(seen), v.take(seen), cell.take(seen)
+        image)^2, per chi-square(1) median: ``u``, ``v`` every texel's image position, ``seen`` which are in view
+        (None: all), ``counts`` the cells' weights. NaN with fewer than 16 such cells in view."""
+        share, cell, flat = self._gain
+        if seen is not None:
+            share, cell = share[seen.take(share)], cell[seen.take(share)]
         texels = np.bincount(cell, minlength=flat.size)
         has = texels > 0
         if np.count_nonzero(has) < 16:
             return math.nan
-        n = cell.size
-        maps = [np.zeros(-(-n // _ROW) * _ROW, np.float32) for _ in range(2)]
-        maps[0][:n], maps[1][:n] = u, v
-        noise = cv2.remap(self._noise, maps[0].reshape(-1, _ROW), maps[1].reshape(-1, _ROW), cv2.INTER_LINEAR,
-                          borderMode=cv2.BORDER_REPLICATE).ravel()[:n]
+        noise = cv2.remap(self._noise, _rows(u.take(share)), _rows(v.take(share)), cv2.INTER_LINEAR,
+                          borderMode=cv2.BORDER_REPLICATE).ravel()[:cell.size]
         means = np.bincount(cell, weights=noise, minlength=flat.size)[has] / texels[has]
         return median(counts.ravel().take(flat[has]) * means * means) / CHI2_1_MEDIAN
 

@@ -288,14 +288,14 @@ class BagSource(Source):
                     given += 1
                     yield t, image, error
         except Exception as exc:  # noqa: BLE001 - lz4 / zstd / sqlite / mcap errors of a damaged bag
-            while held:
-                t, _, image, error = heapq.heappop(held)
-                yield t, image, error
-            yield 0, None, _Unreadable(f"bag unreadable from here on: {type(exc).__name__}: {exc}")
-            return
+            failure = _Unreadable(f"bag unreadable from here on: {type(exc).__name__}: {exc}")
+        else:
+            failure = None
         while held:
             t, _, image, error = heapq.heappop(held)
             yield t, image, error
+        if failure is not None:
+            yield 0, None, failure
 
     def _read(self) -> Frame | None:
         assert self._frames is not None
