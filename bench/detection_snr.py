@@ -65,7 +65,7 @@ ORACLE_DRIVES = ("parked_approach:parked_empty", "parked_approach_bright:parked_
 @functools.cache
 def profiles(name: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(stamps, bearings, x) of the drive's valid profiles."""
-    res = replay(ROOT / "sim_data" / name / "drive.yaml")
+    res = replay(ROOT / "sim_data" / name / "drive.yaml", keep_messages=True)
     ok = [p for p in res.profiles if p.valid]
     return np.array([p.stamp for p in ok]), np.asarray(ok[0].bearings_deg), np.stack([p.x for p in ok])
 

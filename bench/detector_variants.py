@@ -107,7 +107,7 @@ def replayed(path: Path, code: str) -> Replayed:
 
     cache = cache_dir() / "profiles" / code / f"{path.parent.name}_{_drive_key(path)}.pkl"
     if not cache.exists():
-        result = replay(path)
+        result = replay(path, keep_messages=True)
         cache.parent.mkdir(parents=True, exist_ok=True)
         tmp = cache.with_suffix(".partial")
         tmp.write_bytes(pickle.dumps((result.profiles, result.detections)))

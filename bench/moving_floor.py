@@ -142,7 +142,7 @@ def variant(sc: Scenario, tag: str, *, people: bool = True, flat: bool = False) 
 
 def profiles(yml: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """(stamps, bearings, x, valid) of every profile of the replay of ``yml``."""
-    ps = replay(yml).profiles
+    ps = replay(yml, keep_messages=True).profiles
     x = np.stack([np.nan_to_num(np.asarray(p.x, float)) for p in ps])
     return np.array([p.stamp for p in ps]), np.asarray(ps[0].bearings_deg), x, np.array([p.valid for p in ps])
 

@@ -39,6 +39,11 @@ One run, on the same drive per image size (960x540 and 1280x720 by default):
    minute, jumps back 19 frames, 0.63 s of camera motion at once); the RSS of
    the process and its children (the stabiliser's tracker process) is
    sampled at every drive-minute and minute 10 is compared with minute 1.
+   The run is observed as ``replay --out`` observes it (`replay_log.ReplayLog`
+   writing alerts.csv and spilling the profiles, the Foxglove recording), so
+   what the command keeps for its outputs is in the figure
+   (``--compare-kept-messages``: again, keeping every Detection and
+   BearingProfile in memory, as the replay did before `replay_log`);
 
 Drives: the scenario sim_data/scenarios/moving_approach.yaml is rendered
 natively at each size (3 s of unique frames from t=3.5 s, the person
@@ -62,7 +67,7 @@ noisy; the ratios measured in this one run are what the targets compare.
     python bench/throughput.py [--sizes 960x540,1280x720] [--repeat 2] [--skip-memory] [--skip-latency]
                                [--latency-s 20] [--compare-queued] [--compare-decode-ahead] [--compare-predecoded]
                                [--compare-blocks]
-                               [--memory-minutes 10] [--memory-size 960x540]
+                               [--memory-minutes 10] [--memory-size 960x540] [--compare-kept-messages]
 
 At the end, one summary table with the figures issue 8 names, then the targets.
 
@@ -82,6 +87,7 @@ import logging
 import os
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from pathlib import Path
@@ -601,14 +607,30 @@ class LoopedDrive(SourceNode):
         self.src.close()
 
 
-def memory(drive_yaml: Path, launch_file: Path | None, minutes: float) -> LoopedDrive:
+def memory(drive_yaml: Path, launch_file: Path | None, minutes: float, keep_messages: bool = False) -> LoopedDrive:
+    """The replay graph on the looped drive, observed as ``vehicle-nlos replay --out`` observes it: its
+    `ReplayLog` (alerts.csv written as it goes, the profiles spilled) and its Foxglove recording, both
+    into a temporary folder (``keep_messages``: as the replay kept every message before `replay_log`)."""
+    from vehicle_nlos.record import Recording
+    from vehicle_nlos.replay_log import ReplayLog
+
     specs = _swap(_launch(drive_yaml, launch_file), "camera_ingest", "looped_drive",
                   {"drive": str(drive_yaml), "minutes": minutes})
     ex = DeterministicExecutor()
     build(specs, ex)
     levels: dict[str, int] = {}
     ex.subscribe("/nlos/detection", lambda d: levels.__setitem__(d.level.name, levels.get(d.level.name, 0) + 1))
-    ex.run()
+    with tempfile.TemporaryDirectory(prefix="nlos-memory-") as out:
+        log = ReplayLog(Path(out), keep_messages=keep_messages)
+        log.attach(ex)
+        recording = Recording(Path(out) / "recording.mcap", background=True,
+                              camera_k=drive_format.load(drive_yaml).camera.K)
+        recording.attach(ex)
+        try:
+            ex.run()
+        finally:
+            recording.close()
+            log.close()
     src = next(n for n in ex.nodes if isinstance(n, LoopedDrive))
     src.levels = levels
     return src
@@ -636,6 +658,19 @@ class SizeFigures:
     def ratio(self) -> float:
         """The median paired ratio: the machine's speed can change between a best decode and a best replay."""
         return float(np.median(self.paired_ratios))
+
+
+def print_memory(src: LoopedDrive, w: int, h: int, minutes: float) -> float | None:
+    """Print a looped run's RSS series; its growth from the first sample to the last (None: < 2 samples)."""
+    series = ", ".join(f"{m:.0f}:{r:.0f}" for m, r, _ in src.rss_mb)
+    wall = src.rss_mb[-1][2] if src.rss_mb else float("nan")
+    print(f"  {w}x{h} drive looped for {minutes:g} min of drive time on the "
+          f"deterministic executor: {wall:.0f} s wall, {src.k / max(wall, 1e-9):.0f} frames/s")
+    print(f"  RSS (MB) at drive minute: {series}")
+    print(f"  detections: {src.levels}")
+    if len(src.rss_mb) < 2:
+        return None
+    return src.rss_mb[-1][1] / src.rss_mb[0][1] - 1
 
 
 def print_summary(rows: list[SizeFigures], memory_line: str | None) -> None:
@@ -672,6 +707,9 @@ def main() -> int:
                          "(2x2 pixel blocks: faster, less sensitive)")
     ap.add_argument("--memory-minutes", type=float, default=10.0, help="drive minutes of the looped run")
     ap.add_argument("--memory-size", default="960x540", help="image size of the looped run")
+    ap.add_argument("--compare-kept-messages", action="store_true",
+                    help="loop again keeping every Detection and BearingProfile in memory (the replay before "
+                         "replay_log)")
     ap.add_argument("--launch", type=Path, help="graph to run (default: the replay command's launch file)")
     args = ap.parse_args()
     logging.basicConfig(level=logging.WARNING)
@@ -753,20 +791,19 @@ def main() -> int:
               f"({int(args.memory_minutes * 1800)} frames; ~{args.memory_minutes * 1800 / TARGET_FPS_960 / 60:.1f} min "
               f"wall at the {TARGET_FPS_960:.0f} frames/s target)", flush=True)
         src = memory(drive_yaml, args.launch, args.memory_minutes)
-        series = ", ".join(f"{m:.0f}:{r:.0f}" for m, r, _ in src.rss_mb)
-        wall = src.rss_mb[-1][2] if src.rss_mb else float("nan")
-        print(f"  {w}x{h} drive looped for {args.memory_minutes:g} min of drive time on the "
-              f"deterministic executor: {wall:.0f} s wall, {src.k / max(wall, 1e-9):.0f} frames/s")
-        print(f"  RSS (MB) at drive minute: {series}")
-        print(f"  detections: {src.levels}")
-        if len(src.rss_mb) >= 2:
+        growth = print_memory(src, w, h, args.memory_minutes)
+        if growth is not None:
             first, last = src.rss_mb[0][1], src.rss_mb[-1][1]
-            growth = last / first - 1
             memory_line = (f"memory, {w}x{h} looped: RSS {first:.0f} MB at minute {src.rss_mb[0][0]:.0f}, "
                            f"{last:.0f} MB at minute {src.rss_mb[-1][0]:.0f} ({growth:+.1%})")
             verdicts.append((f"memory flat within {TARGET_MEM:.0%} between minute {src.rss_mb[0][0]:.0f} and "
                              f"{src.rss_mb[-1][0]:.0f} ({first:.0f} -> {last:.0f} MB, {growth:+.1%})",
                              abs(growth) <= TARGET_MEM))
+        if args.compare_kept_messages:
+            print("  again, keeping every Detection and BearingProfile in memory (the replay before replay_log):",
+                  flush=True)
+            print_memory(memory(drive_yaml, args.launch, args.memory_minutes, keep_messages=True), w, h,
+                         args.memory_minutes)
         print()
     print_summary(rows, memory_line)
     print("targets:")

@@ -26,7 +26,7 @@ DRIVE = project_share() / "sim_data/parked_approach/drive.yaml"
 @pytest.fixture(scope="module")
 def replayed(tmp_path_factory: pytest.TempPathFactory):
     out = tmp_path_factory.mktemp("replay")
-    result = replay(DRIVE, can_log=out / "can.log", out=out, start=1.0, duration=2.0)
+    result = replay(DRIVE, can_log=out / "can.log", out=out, start=1.0, duration=2.0, keep_messages=True)
     return result, out
 
 
@@ -45,7 +45,7 @@ def test_the_warm_ups_overlap_so_the_system_sees_after_about_two_seconds() -> No
     """The background's cells, then a few frames of the inference's noise estimates, then the detector's
     warm-up, which learns from the inference's profiles while they settle (not after them): UNAVAILABLE
     (STARTUP) until then, CLEAR from ~2.2 s of a parked drive."""
-    result = replay(DRIVE, duration=2.5)
+    result = replay(DRIVE, duration=2.5, keep_messages=True)
     clear = [d.stamp for d in result.detections if d.level == msgs.AlertLevel.CLEAR]
     assert clear, "no CLEAR in the first 2.5 s: the warm-ups ran one after the other again"
     start = (GroundBackground().warmup_frames + CornerInference().warmup_frames) / 30 + DetectorConfig().warmup_s
@@ -66,6 +66,28 @@ def test_outputs_a_person_can_open(replayed) -> None:
     with (out / "alerts.csv").open() as f:
         rows = list(csv.DictReader(f))
     assert len(rows) == result.frames and {r["level"] for r in rows} <= {lv.name for lv in msgs.AlertLevel}
+
+
+def test_the_outputs_hold_every_frame_the_graph_published(replayed) -> None:
+    """alerts.csv is written row by row and the profiles spilled to disk as the run goes (`replay_log`),
+    not from messages kept to the end: both hold exactly the messages the graph published."""
+    from vehicle_nlos.replay_log import alerts_csv_row
+
+    result, out = replayed
+    with (out / "alerts.csv").open(newline="") as f:
+        rows = list(csv.reader(f))[1:]
+    assert rows == [[str(v) for v in alerts_csv_row(d)] for d in result.detections]
+    with np.load(out / "profiles.npz") as z:
+        saved = {k: z[k] for k in z.files}
+    ps = result.profiles
+    assert np.array_equal(saved["t"], [p.stamp for p in ps])
+    assert np.array_equal(saved["x"], np.stack([np.where(p.valid, p.x, np.nan) for p in ps]).astype(np.float32),
+                          equal_nan=True)
+    assert np.array_equal(saved["std"], np.stack([p.std for p in ps]), equal_nan=True)
+    levels = {d.seq: int(d.level) for d in result.detections}
+    assert saved["level"].tolist() == [levels[p.seq] for p in ps] and saved["valid"].any()
+    assert sorted(p.name for p in out.iterdir()) == ["alerts.csv", "can.log", "overlay.png", "profiles.npz",
+                                                     "recording.mcap", "spacetime.png"]  # no spill file left
 
 
 def test_can_log_is_in_drive_time(replayed) -> None:
@@ -205,7 +227,7 @@ def test_damaged_frames_are_survived_reported_and_unavailable(tmp_path: Path) ->
     UNAVAILABLE with CORRUPT_FRAME (also on NLOS_STATUS), and the child process changes no byte."""
     damage = {0: "garbage", 1: "garbage", 70: "small", 71: "garbage", 72: "garbage"}
     drive = _image_drive(tmp_path, 90, damage)
-    child = replay(drive, can_log=tmp_path / "child.log")
+    child = replay(drive, can_log=tmp_path / "child.log", keep_messages=True)
     inline = replay(drive, can_log=tmp_path / "inline.log", params=["stabilizer.tracker_process:=false"])
     assert child.frames == inline.frames == 90
     assert (tmp_path / "child.log").read_bytes() == (tmp_path / "inline.log").read_bytes()
@@ -385,7 +407,7 @@ def test_a_recording_that_ends_early_says_unavailable_to_its_end(tmp_path: Path)
     drive = tmp_path / "drive.yaml"
     drive.write_text(DRIVE.read_text())
     (tmp_path / "video.mp4").write_bytes(full.read_bytes()[: ends[59]])  # 60 whole packets: 2 s
-    result = replay(drive, can_log=tmp_path / "can.log")
+    result = replay(drive, can_log=tmp_path / "can.log", keep_messages=True)
     last_frame = max(d.stamp for d in result.detections if not d.faults & msgs.Fault.NO_FRAMES)
     assert last_frame < 2.1 and length > 9.9
     alerts = decode_log(tmp_path / "can.log", "NLOS_ALERT")
@@ -415,8 +437,8 @@ def test_a_moving_drive_replayed_from_start_is_stabilised_as_from_frame_0() -> N
     patch with it, ~125 px off the corner, and never recovered; the stabiliser now tracks the frames
     before the start first, and from 4 s its homographies are those of a replay from frame 0."""
     moving = project_share() / "sim_data/moving_approach/drive.yaml"
-    full = replay(moving, duration=4.2, params=["stabilizer.tracker_process:=false"])
-    late = replay(moving, start=4.0, duration=0.2)  # with the tracker process, as the command runs
+    full = replay(moving, duration=4.2, params=["stabilizer.tracker_process:=false"], keep_messages=True)
+    late = replay(moving, start=4.0, duration=0.2, keep_messages=True)  # with the tracker process, as the command runs
     corner = {p.seq: p.quality.corner_px for p in full.profiles}
     assert [p.seq for p in late.profiles] == list(range(120, 126))
     assert all(p.quality.corner_px == corner[p.seq] for p in late.profiles)
@@ -429,9 +451,10 @@ def test_the_overlay_shows_the_replayed_frame_with_its_own_homography_and_region
     from vehicle_nlos import geometry
     from vehicle_nlos import overlay as ov
     from vehicle_nlos.replay import write_outputs
+    from vehicle_nlos.replay_log import ReplayLog
 
     moving = project_share() / "sim_data/moving_approach/drive.yaml"
-    r = replay(moving, start=4.0, duration=0.1, out=tmp_path, params=["stabilizer.rho_max:=2.0"])
+    r = replay(moving, start=4.0, duration=0.1, out=tmp_path, params=["stabilizer.rho_max:=2.0"], keep_messages=True)
     img = cv2.imread(str(tmp_path / "overlay.png"))
     marks = np.all(img == ov.CORNER_COLOUR, axis=2)
     marks[:80, :420] = False  # the key's line "corner (...)" is written in that colour too
@@ -444,7 +467,7 @@ def test_the_overlay_shows_the_replayed_frame_with_its_own_homography_and_region
     patch = msgs.GroundPatch(stamp=0.0, seq=0, values=np.zeros((2, 2), np.float32), mask=np.zeros((2, 2), bool),
                              H=H, rho_range=(0.3, 2.0))
     (tmp_path / "unit").mkdir()
-    write_outputs(replace(r, profiles=[]), tmp_path / "unit", (frame, patch))
+    write_outputs(replace(r, log=ReplayLog()), tmp_path / "unit", (frame, patch))
     drawn = cv2.imread(str(tmp_path / "unit" / "overlay.png"))
     assert np.array_equal(drawn, ov.draw(frame.image, H, geometry.Region(0.3, 2.0)))
     assert not np.array_equal(drawn, ov.draw(frame.image, H, geometry.Region()))

@@ -36,7 +36,7 @@ import numpy as np
 from foxglove.channels import CameraCalibrationChannel, CompressedImageChannel
 from foxglove.messages import CameraCalibration, CompressedImage, Timestamp
 
-from vehicle_nlos import msgs
+from vehicle_nlos import msgs, topics
 
 
 @dataclasses.dataclass(frozen=True, slots=True)
@@ -359,6 +359,13 @@ class Recording:
             self.patch(topic, msg)
         else:
             self.json(topic, msg.stamp, msg)
+
+    def attach(self, executor: Any) -> None:
+        """Record every logged topic of ``topics.TOPICS`` an executor's graph publishes (as an outside
+        observer)."""
+        for name, topic in topics.TOPICS.items():
+            if topic.logged:
+                executor.subscribe("/" + name, lambda m, t="/" + name: self.message(t, m))
 
     def close(self) -> None:
         """Write what is queued, finish the file; a writer thread's error is raised here."""

@@ -7,15 +7,15 @@ byte-identical CAN logs on every run, as fast as the CPU allows unless
 ``--realtime``. With ``--out DIR`` it writes what a person looks at:
 ``recording.mcap`` (Foxglove), ``spacetime.png``, ``overlay.png``,
 ``alerts.csv`` and ``profiles.npz`` (input of ``vehicle-nlos spacetime``).
-The recording and the CAN log, written as the run goes, carry partial names
-(``can.partial.log``) until it ends: a run that fails inside leaves an earlier
-run's outputs whole.
+The recording, ``alerts.csv`` and the CAN log, written as the run goes, carry
+partial names (``can.partial.log``) until it ends: a run that fails inside
+leaves an earlier run's outputs whole. What the run keeps in memory for the
+summary and the outputs does not grow with the drive (`replay_log`).
 """
 
 from __future__ import annotations
 
 import argparse
-import csv
 import math
 import sys
 import time
@@ -23,11 +23,11 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
 
 from vehicle_nlos import drive as drive_format
-from vehicle_nlos import msgs, topics
+from vehicle_nlos import msgs
 from vehicle_nlos.errors import ConfigError
+from vehicle_nlos.replay_log import Alert, ReplayLog
 
 LAUNCH_FILE = "launch/replay.launch.yaml"
 
@@ -35,16 +35,6 @@ LAUNCH_FILE = "launch/replay.launch.yaml"
 def project_share() -> Path:
     """The folder holding launch/ (what ``$(find-pkg-share vehicle_nlos)`` resolves to)."""
     return Path(__file__).resolve().parent.parent
-
-
-@dataclass(slots=True)
-class Alert:
-    """A change of the alert level, at drive time ``t``."""
-
-    t: float
-    level: msgs.AlertLevel
-    bearing_deg: float
-    confidence: float
 
 
 @dataclass(slots=True)
@@ -59,9 +49,18 @@ class ReplayResult:
     problems: list[str] = field(default_factory=list)  # outputs that could not be written, and why
     wall_s: float = 0.0
     drive_s: float = 0.0
-    detections: list[msgs.Detection] = field(default_factory=list)
-    profiles: list[msgs.BearingProfile] = field(default_factory=list)
+    log: ReplayLog = field(default_factory=ReplayLog)
     report: str = ""
+
+    @property
+    def detections(self) -> list[msgs.Detection] | None:
+        """Every frame's Detection, if the replay was asked to keep them (``keep_messages``), else None."""
+        return self.log.detections
+
+    @property
+    def profiles(self) -> list[msgs.BearingProfile] | None:
+        """Every frame's BearingProfile, if the replay was asked to keep them, else None."""
+        return self.log.profiles
 
     @property
     def fps(self) -> float:
@@ -73,17 +72,11 @@ class ReplayResult:
 
     @property
     def alerts(self) -> list[Alert]:
-        out: list[Alert] = []
-        for d in self.detections:
-            if not out or out[-1].level != d.level:
-                out.append(Alert(d.stamp, d.level, d.bearing_deg, d.confidence))
-        return out
+        return self.log.alerts
 
     @property
     def fraction_unavailable(self) -> float:
-        if not self.detections:
-            return 1.0
-        return sum(d.level == msgs.AlertLevel.UNAVAILABLE for d in self.detections) / len(self.detections)
+        return self.log.unavailable / self.log.decided if self.log.decided else 1.0
 
     def summary(self) -> str:
         lines = [f"replayed {self.frames} frames ({self.drive_s:.1f} s of drive) in {self.wall_s:.2f} s: "
@@ -133,8 +126,9 @@ def _frames_in_span(n: int | None, fps: float | None, start: float, duration: fl
 def replay(drive_path: str | Path, *, can_log: str | Path | None = None, out: str | Path | None = None,
            realtime: bool = False, start: float = 0.0, duration: float | None = None,
            params: list[str] | tuple[str, ...] = (), progress: bool = False,
-           launch_file: str | Path | None = None) -> ReplayResult:
-    """Run the replay graph over one drive; see the module docstring."""
+           launch_file: str | Path | None = None, keep_messages: bool = False) -> ReplayResult:
+    """Run the replay graph over one drive; see the module docstring. ``keep_messages``: keep every
+    Detection and BearingProfile in the result (memory grows with the drive; tests and benches)."""
     from vehicle_nlos.runtime import DeterministicExecutor, apply_overrides, build, load_launch
 
     d = drive_format.load(drive_path)
@@ -161,7 +155,8 @@ def replay(drive_path: str | Path, *, can_log: str | Path | None = None, out: st
             raise ConfigError(f"cannot make the output folder: {exc.strerror or exc}", file=out_dir, key="out",
                               expected="a folder that can be written") from None
     staged: dict[Path, Path] = {}  # output -> the file the run writes it to, renamed when the run has ended
-    for final in ([Path(can_log).resolve()] if can_log else []) + ([out_dir / "recording.mcap"] if out_dir else []):
+    for final in ([Path(can_log).resolve()] if can_log else []) + ([out_dir / "recording.mcap", out_dir / "alerts.csv"]
+                                                                   if out_dir else []):
         if final.is_dir():
             log = final.suffix == ".log"
             raise ConfigError(f"cannot write the {'CAN log' if log else 'recording'}: it is a folder", file=final,
@@ -175,12 +170,17 @@ def replay(drive_path: str | Path, *, can_log: str | Path | None = None, out: st
                             [*overrides, *params])
     executor = DeterministicExecutor()
     build(specs, executor)
-    result = ReplayResult(drive=d)
-    executor.subscribe("/nlos/detection", result.detections.append)
-    executor.subscribe("/nlos/profile", result.profiles.append)
+    try:
+        log = ReplayLog(out_dir, staged[out_dir / "alerts.csv"] if out_dir else None, keep_messages=keep_messages)
+    except OSError as exc:
+        raise ConfigError(f"cannot write alerts.csv: {exc.strerror or exc}", file=out_dir, key="out",
+                          expected="a folder that can be written") from None
+    result = ReplayResult(drive=d, log=log)
+    log.attach(executor)
     try:
         executor.start()  # the nodes' set-up (the drive's frames opened) before anything is written into --out
     except BaseException:
+        log.close()
         _discard(staged)
         raise
     recording = None
@@ -192,12 +192,11 @@ def replay(drive_path: str | Path, *, can_log: str | Path | None = None, out: st
                                   camera_k=d.camera.K)
         except (OSError, RuntimeError) as exc:  # foxglove's own errors are RuntimeErrors
             executor.stop()
+            log.close()
             _discard(staged)
             raise ConfigError(f"cannot write the recording: {exc}", file=out_dir / "recording.mcap",
                               key="out", expected="a folder that can be written") from None
-        for name, topic in topics.TOPICS.items():
-            if topic.logged:
-                executor.subscribe("/" + name, lambda m, t="/" + name: recording.message(t, m))
+        recording.attach(executor)
     frames = _FrameCounter()
     executor.subscribe("/camera/image_raw", frames)
     executor.subscribe("/ground/patch", frames.patch)
@@ -223,6 +222,7 @@ def replay(drive_path: str | Path, *, can_log: str | Path | None = None, out: st
     except KeyboardInterrupt:  # Ctrl-C: stop here, and keep what was replayed (outputs, summary)
         result.interrupted = ended = True
     except BaseException as exc:
+        log.close()
         if staged:
             exc.add_note(f"the outputs of an earlier run are kept; this run's, until it failed: "
                          f"{', '.join(str(part) for part in staged.values() if part.exists())}")
@@ -236,23 +236,28 @@ def replay(drive_path: str | Path, *, can_log: str | Path | None = None, out: st
             except (OSError, RuntimeError) as exc:  # a full disk: the rest is still written and reported
                 result.problems.append(f"{out_dir / 'recording.mcap'}: {exc.__cause__ or exc}")
                 staged[out_dir / "recording.mcap"].unlink(missing_ok=True)
+        log.close_csv()
         if ended:
             _publish_staged(staged, result)
         if bar:
             bar(frames.n, frames.n)
             bar.close()
     # Ctrl-C can cut a frame short between the camera and the detector: the frames replayed are those decided
-    n = min(frames.n, len(result.detections)) if result.interrupted else frames.n
+    n = min(frames.n, log.decided) if result.interrupted else frames.n
     result.frames, result.decoded = n, min(frames.valid, n)
     if not frames.n and not result.interrupted:
+        log.close()
         raise ConfigError(f"no frame to replay from {start} s on" if start else "the drive has no frames",
                           file=d.path, key="start" if start else "video",
                           expected=f"a start within the drive ({known or 'its'} frames)"
                           if start else "a video with frames")
     result.drive_s = result.frames / d.fps if d.fps else frames.last_stamp - (frames.first_stamp or 0.0)
     result.report = executor.report()
-    if out_dir:
-        write_outputs(result, out_dir, frames.first, truth)
+    try:
+        if out_dir:
+            write_outputs(result, out_dir, frames.first, truth)
+    finally:
+        log.close()
     return result
 
 
@@ -282,28 +287,12 @@ def _publish_staged(staged: dict[Path, Path], result: ReplayResult) -> None:
             result.written.append(final)
 
 
-def write_alerts_csv(result: ReplayResult, path: Path) -> None:
-    """One row per frame: drive time (as the CAN log writes it), level, the tracked target, faults.
-
-    The target's bearing and rate are empty cells unless the level is MOTION or APPROACHING: bearing 0
-    is a real bearing (just behind the wall edge), not "no target". ``faults`` is the bitmask of
-    NLOS_STATUS, ``fault_names`` the same by name."""
-    with path.open("w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(["t", "seq", "level", "bearing_deg", "bearing_rate_dps", "confidence", "snr", "faults",
-                    "fault_names"])
-        for d in result.detections:
-            seen = d.level in msgs.TARGET_LEVELS
-            w.writerow([f"{d.stamp:.6f}", d.seq, d.level.name, f"{d.bearing_deg:.2f}" if seen else "",
-                        f"{d.bearing_rate_dps:.2f}" if seen else "", f"{d.confidence:.3f}", f"{d.snr:.2f}",
-                        int(d.faults), "|".join(msgs.flag_names(msgs.Fault(int(d.faults))))])
-
-
 def write_outputs(result: ReplayResult, out_dir: Path, first: tuple[msgs.Image, msgs.GroundPatch] | None,
                   truth: drive_format.Truth | None = None) -> None:
-    """alerts.csv, overlay.png (``first``: a frame and its patch), profiles.npz and spacetime.png (with
-    ``truth`` drawn in) beside the recording. Each that is made goes into ``result.written``; one that
-    cannot be (a full disk) into ``result.problems``, and the others are still made."""
+    """overlay.png (``first``: a frame and its patch), profiles.npz and spacetime.png (with ``truth``
+    drawn in; from the profiles ``result.log`` spilled) beside the recording and alerts.csv. Each that is
+    made goes into ``result.written``; one that cannot be (a full disk) into ``result.problems``, and the
+    others are still made."""
     import cv2
 
     from vehicle_nlos import geometry, overlay, spacetime
@@ -319,28 +308,21 @@ def write_outputs(result: ReplayResult, out_dir: Path, first: tuple[msgs.Image, 
         except (OSError, ValueError, cv2.error) as exc:
             result.problems.append(f"{path}: {exc}")
 
-    attempt("alerts.csv", lambda path: write_alerts_csv(result, path))
     if first is not None:
         image, patch = first
         region = geometry.Region(*patch.rho_range) if patch.rho_range else geometry.Region()
         attempt("overlay.png", lambda path: cv2.imwrite(str(path), overlay.draw(image.image, patch.H, region)))
-    made = {"overlay.png": first is not None, "profiles.npz": bool(result.profiles),
-            "spacetime.png": bool(result.profiles)}
+    table = result.log.table()
+    made = {"overlay.png": first is not None, "profiles.npz": table is not None, "spacetime.png": table is not None}
     for name in (n for n, ok in made.items() if not ok):  # not left from an earlier run beside this one's
         (out_dir / name).unlink(missing_ok=True)
-    if not result.profiles:
+    if table is None:
         return
-    t = np.array([p.stamp for p in result.profiles])
-    x = np.stack([np.where(p.valid, p.x, np.nan) for p in result.profiles])
-    levels = {d.seq: int(d.level) for d in result.detections}
-    level = np.array([levels.get(p.seq, int(msgs.AlertLevel.UNAVAILABLE)) for p in result.profiles])
-    bearings = result.profiles[0].bearings_deg
     attempt("profiles.npz", lambda path: spacetime.save_profiles(
-        path, t, bearings, x, std=np.stack([p.std for p in result.profiles]),
-        valid=np.array([p.valid for p in result.profiles]), level=level))
+        path, table.t, table.bearings_deg, table.x, std=table.std, valid=table.valid, level=table.level))
     tracks, emerge = spacetime.truth_tracks(truth) if truth is not None else ([], [])
     attempt("spacetime.png", lambda path: spacetime.write_spacetime_png(
-        path, t, bearings, x, truth=tracks, emerge=emerge, level=level,
+        path, table.t, table.bearings_deg, table.x, truth=tracks, emerge=emerge, level=table.level,
         title=f"{result.drive.path.parent.name}: hidden bearing profile"))
 
 
