@@ -29,6 +29,7 @@ from vehicle_nlos.runtime import Param, SourceNode
 NO_IMAGE = np.zeros((0, 0), np.uint8)  # the image of an invalid frame: nothing to look at
 POLL_S = 0.1  # longest a poll waits for a live frame (the threaded executor's budget)
 PACE_MAX_S = 1.0  # a file played live waits at most this long for its next frame
+DARK_MAX = 16  # a first frame brightest below this is "nearly black", said once (12 bits in 16 keep 0..15)
 
 
 class CameraIngest(SourceNode):
@@ -47,6 +48,9 @@ class CameraIngest(SourceNode):
         "encoding": Param("mono8", "published encoding (mono8: luma, Y plane when the video is YUV)",
                           choices=("mono8", "bgr8")),
         "frame_id": Param("camera", "frame_id of the published images"),
+        "depth_bits": Param(16, "bags and image folders: data bits of 16-bit frames, from the least significant "
+                                "bit up (12: a 12-bit camera's 0..4095); the top 8 of them are published",
+                            min=9, max=16),
         "device": Param("", "v4l2: /dev/videoN; depthai: MxID/serial or IP ('' = first device)"),
         "width": Param(1280, "camera output width (px)", min=16, max=8192),
         "height": Param(720, "camera output height (px)", min=16, max=8192),
@@ -88,6 +92,7 @@ class CameraIngest(SourceNode):
         self.seq = -1
         self.published = 0
         self.drive_size: tuple[int, int] | None = None  # the drive's camera.width/height until the first frame
+        self.dark_checked = False  # the first valid frame is looked at once: nearly black?
         if self.param("drive"):
             cam = drive_format.load(self.param("drive")).camera
             if cam.width and cam.height:
@@ -145,6 +150,13 @@ class CameraIngest(SourceNode):
             if size != expected:
                 self.log.warning("%s: frames are %dx%d, the drive's camera.width/height say %dx%d: is "
                                  "corner.image_to_ground for these frames?", self.source.describe(), *size, *expected)
+        if frame.valid and not self.dark_checked:
+            self.dark_checked = True
+            brightest = int(frame.image.max())
+            if brightest < DARK_MAX:
+                self.log.warning("%s: the first frame is nearly black (brightest pixel %d of 255): too little light "
+                                 "or exposure, or 16-bit frames of a 10- or 12-bit camera (set camera_ingest."
+                                 "depth_bits)", self.source.describe(), brightest)
         image = frame.image if frame.valid else NO_IMAGE
         self.pub.publish(Image(stamp=frame.stamp, seq=frame.seq, valid=frame.valid, image=image,
                                encoding=self.param("encoding"), frame_id=self.param("frame_id"),

@@ -482,6 +482,33 @@ def test_image_message_encodings(frames):
         decode_image(_image_msg("32FC1", g.astype(np.float32)), "mono8")
 
 
+def test_16_bit_frames_of_a_12_bit_camera_are_read_by_their_data_bits(tmp_path):
+    """A 12-bit camera's frames in a 16-bit encoding (0..4095): the top byte, as cv_bridge and imread
+    take it, is 0..15, nearly black; with the data bits given (camera_ingest.depth_bits) the top 8 of
+    those are read, from bags and image folders alike, and values beyond them are white, not wrapped."""
+    from vehicle_nlos.camera.base import to_8bit
+
+    g = cv2.cvtColor(pattern_frames(1, H, W)[0], cv2.COLOR_BGR2GRAY)
+    g12 = g.astype(np.uint16) << 4 | 0x9  # 12 bits of data, the low 4 below the 8 kept
+    assert np.array_equal(decode_image(_image_msg("mono16", g12.astype("<u2")), "mono8", bits=12), g)
+    assert np.array_equal(decode_image(_image_msg("mono16", g12.astype("<u2")), "mono8"), g >> 4)
+    assert to_8bit(np.array([4095, 4096, 65535], np.uint16), 12).tolist() == [255, 255, 255]
+    assert to_8bit(np.array([1023, 512], np.uint16), 10).tolist() == [255, 128]
+    bag = write_bag(tmp_path / "bag", [g12] * 3, 30.0)
+    folder = tmp_path / "png"
+    folder.mkdir()
+    for k in range(3):
+        cv2.imwrite(str(folder / f"{k:03d}.png"), g12)
+    for path, topic in ((bag, "/camera/image_raw"), (folder, None)):
+        for bits, want in ((12, g), (16, g >> 4)):
+            with source_for_path(path, topic=topic, fps=30.0, bits=bits) as src:
+                assert np.array_equal(src.read().image, want), (path, bits)
+        with source_for_path(path, topic=topic, fps=30.0, encoding="bgr8", bits=12) as src:
+            assert np.array_equal(src.read().image, cv2.cvtColor(g, cv2.COLOR_GRAY2BGR)), path
+    with pytest.raises(SourceError, match="data bits 8: expected an integer 9-16"):
+        source_for_path(folder, bits=8)
+
+
 def test_bag_errors_are_clear(tmp_path, frames):
     with pytest.raises(SourceError, match="no such bag"):
         source_for_path(tmp_path / "none.bag", topic="/camera/image_raw").open()

@@ -90,6 +90,21 @@ def test_bag_by_path_and_topic_in_bgr8(tmp_path):
     assert np.abs(seen[5].image.astype(float) - frames[5]).mean() < 3.0
 
 
+def test_a_12_bit_bag_reads_nearly_black_with_a_warning_until_depth_bits_says_12(tmp_path, caplog):
+    g = cv2.cvtColor(pattern_frames(1)[0], cv2.COLOR_BGR2GRAY)
+    bag = write_bag(tmp_path / "cam", [g.astype(np.uint16) << 4] * 4, 30.0)
+    for bits, want, warned in ((16, g >> 4, True), (12, g, False)):
+        caplog.clear()
+        with caplog.at_level(logging.WARNING, logger="camera_ingest"):
+            seen = run_node({"path": str(bag), "topic": "/camera/image_raw", "depth_bits": bits})
+        assert len(seen) == 4 and all(np.array_equal(m.image, want) for m in seen)
+        said = [r.getMessage() for r in caplog.records if "nearly black" in r.getMessage()]
+        assert len(said) == warned
+        assert not warned or f"brightest pixel {g.max() >> 4} of 255" in said[0] and "depth_bits" in said[0]
+    with pytest.raises(ParameterError, match="depth_bits"):
+        run_node({"path": str(bag), "topic": "/camera/image_raw", "depth_bits": 8})
+
+
 def test_depthai_replay_video_feeds_the_node(tmp_path):
     """No device here, but DepthAI's ReplayVideo host node drives the same node and code path."""
     write_video(tmp_path / "rec.mp4", pattern_frames(20), 30.0, "h264")

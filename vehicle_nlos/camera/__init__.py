@@ -61,19 +61,20 @@ def kind_of_path(path: str | Path) -> str:
 
 
 def source_for_path(path: str | Path, *, topic: str | None = None, fps: float | None = None,
-                    encoding: str = "mono8", clock: str = "fps") -> Source:
-    """An unopened file source for a video file, an image folder or a bag (which needs ``topic``)."""
+                    encoding: str = "mono8", clock: str = "fps", bits: int = 16) -> Source:
+    """An unopened file source for a video file, an image folder or a bag (which needs ``topic``);
+    ``bits``: the data bits of a bag's or an image folder's 16-bit frames (`base.to_8bit`)."""
     kind = kind_of_path(path)
     if kind == "bag":
-        return source_class("bag")(path, topic=topic or "", encoding=encoding, fps=fps)
+        return source_class("bag")(path, topic=topic or "", encoding=encoding, fps=fps, bits=bits)
     if kind == "images":
-        return source_class("images")(path, encoding=encoding, fps=fps or 30.0)
+        return source_class("images")(path, encoding=encoding, fps=fps or 30.0, bits=bits)
     return source_class("video")(path, encoding=encoding, fps=fps, clock=clock)
 
 
-def source_for_drive(drive: Any, encoding: str = "mono8", clock: str = "fps") -> Source:
+def source_for_drive(drive: Any, encoding: str = "mono8", clock: str = "fps", bits: int = 16) -> Source:
     """The unopened source of a `vehicle_nlos.drive.Drive`: frame k at k / fps, bags on their stamps."""
-    return source_for_path(drive.video, topic=drive.topic, fps=drive.fps, encoding=encoding, clock=clock)
+    return source_for_path(drive.video, topic=drive.topic, fps=drive.fps, encoding=encoding, clock=clock, bits=bits)
 
 
 def source_from_config(cfg: Mapping[str, Any], *, timeout_s: float = 0.1) -> Source:
@@ -86,7 +87,8 @@ def source_from_config(cfg: Mapping[str, Any], *, timeout_s: float = 0.1) -> Sou
 
     encoding = cfg["encoding"]
     if cfg.get("drive"):
-        return source_for_drive(drive_format.load(cfg["drive"]), encoding=encoding, clock=cfg["clock"])
+        return source_for_drive(drive_format.load(cfg["drive"]), encoding=encoding, clock=cfg["clock"],
+                                bits=cfg["depth_bits"])
     name = cfg["source"]
     camera = {k: cfg[k] for k in ("width", "height", "fps", "auto_exposure", "exposure_us", "auto_white_balance",
                                   "white_balance_k", "lens_position")}
@@ -101,8 +103,9 @@ def source_from_config(cfg: Mapping[str, Any], *, timeout_s: float = 0.1) -> Sou
         raise SourceError(f"camera source {name!r} needs a 'path' (or a 'drive')")
     if name == "auto":
         return source_for_path(cfg["path"], topic=cfg["topic"] or None, fps=cfg["fps"], encoding=encoding,
-                               clock=cfg["clock"])
-    extra = {"bag": {"topic": cfg["topic"]}, "video": {"clock": cfg["clock"]}}.get(name, {})
+                               clock=cfg["clock"], bits=cfg["depth_bits"])
+    extra = {"bag": {"topic": cfg["topic"], "bits": cfg["depth_bits"]}, "video": {"clock": cfg["clock"]},
+             "images": {"bits": cfg["depth_bits"]}}.get(name, {})
     return source_class(name)(cfg["path"], encoding=encoding, fps=cfg["fps"], **extra)
 
 

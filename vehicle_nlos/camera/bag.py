@@ -31,7 +31,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from vehicle_nlos.camera.base import Frame, Source
+from vehicle_nlos.camera.base import Frame, Source, check_bits, to_8bit
 from vehicle_nlos.errors import SourceError
 
 REORDER = 8  # messages held to put the stream in header-stamp order
@@ -50,7 +50,7 @@ _ENCODINGS: dict[str, tuple[int, int, int | None, int | None]] = {
     "bgra8": (4, 1, cv2.COLOR_BGRA2BGR, cv2.COLOR_BGRA2GRAY),
     "8UC4": (4, 1, cv2.COLOR_BGRA2BGR, cv2.COLOR_BGRA2GRAY),
     "rgba8": (4, 1, cv2.COLOR_RGBA2BGR, cv2.COLOR_RGBA2GRAY),
-    "bgr16": (3, 2, None, cv2.COLOR_BGR2GRAY),  # 16-bit colour: the top 8 bits, as mono16
+    "bgr16": (3, 2, None, cv2.COLOR_BGR2GRAY),  # 16-bit: the top 8 of the data bits (base.to_8bit)
     "16UC3": (3, 2, None, cv2.COLOR_BGR2GRAY),
     "rgb16": (3, 2, cv2.COLOR_RGB2BGR, cv2.COLOR_RGB2GRAY),
     "bgra16": (4, 2, cv2.COLOR_BGRA2BGR, cv2.COLOR_BGRA2GRAY),
@@ -68,8 +68,9 @@ _ENCODINGS: dict[str, tuple[int, int, int | None, int | None]] = {
 }
 
 
-def decode_image(msg: object, encoding: str) -> np.ndarray:
-    """A sensor_msgs/Image as mono8 or bgr8; ``ValueError`` if its fields do not add up."""
+def decode_image(msg: object, encoding: str, bits: int = 16) -> np.ndarray:
+    """A sensor_msgs/Image as mono8 or bgr8; ``ValueError`` if its fields do not add up. 16-bit
+    encodings hold ``bits`` of data from the least significant bit up (`to_8bit`)."""
     enc = msg.encoding
     if enc not in _ENCODINGS:
         raise ValueError(f"unsupported image encoding {enc!r} (supported: {', '.join(_ENCODINGS)})")
@@ -80,9 +81,8 @@ def decode_image(msg: object, encoding: str) -> np.ndarray:
     if h <= 0 or w <= 0 or step < row or data.size < h * step:
         raise ValueError(f"{enc} {w}x{h}: step {step} and {data.size} data bytes do not match")
     rows = data[: h * step].reshape(h, step)[:, :row]
-    if depth == 2:  # 16-bit: keep the top 8 bits
-        dtype = ">u2" if msg.is_bigendian else "<u2"
-        rows = (np.ascontiguousarray(rows).view(dtype) >> 8).astype(np.uint8)
+    if depth == 2:
+        rows = to_8bit(np.ascontiguousarray(rows).view(">u2" if msg.is_bigendian else "<u2"), bits)
     img = rows.reshape(h, w, channels) if channels > 1 else rows
     if channels == 2:  # packed YUV: OpenCV wants h x w x 2
         img = np.ascontiguousarray(img)
@@ -180,10 +180,12 @@ class BagSource(Source):
     name = "bag"
 
     def __init__(self, path: str | Path, *, topic: str, encoding: str = "mono8",
-                 fps: float | None = None) -> None:
+                 fps: float | None = None, bits: int = 16) -> None:
         super().__init__(encoding=encoding)
         if not topic:
             raise SourceError(f"{path}: a bag needs the image topic (e.g. /camera/image_raw)")
+        check_bits(bits)
+        self.bits = bits
         self.path = Path(path)
         self.topic = topic
         self.fps = fps
@@ -267,7 +269,8 @@ class BagSource(Source):
                     stamp = msg.header.stamp
                     if stamp.sec or stamp.nanosec:
                         header_ns = stamp.sec * 1_000_000_000 + stamp.nanosec
-                    image = (decode_compressed if conn.msgtype == COMPRESSED else decode_image)(msg, self.encoding)
+                    image = (decode_compressed(msg, self.encoding) if conn.msgtype == COMPRESSED
+                             else decode_image(msg, self.encoding, self.bits))
                 except Exception as exc:  # noqa: BLE001 - a damaged message (SerdeError, cv2.error, ...) is one frame
                     error = f"undecodable message: {type(exc).__name__}: {exc}"
                 if header_ns is not None:

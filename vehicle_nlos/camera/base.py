@@ -29,6 +29,20 @@ import numpy as np
 from vehicle_nlos.errors import SourceError
 
 ENCODINGS = ("mono8", "bgr8")
+BITS_RANGE = (9, 16)  # data bits of 16-bit frames (camera_ingest's depth_bits)
+
+
+def check_bits(bits: int) -> None:
+    """Refuse data bits of 16-bit frames that `to_8bit` cannot take."""
+    if not (isinstance(bits, int) and BITS_RANGE[0] <= bits <= BITS_RANGE[1]):
+        raise SourceError(f"16-bit frames' data bits {bits!r}: expected an integer {BITS_RANGE[0]}-{BITS_RANGE[1]}")
+
+
+def to_8bit(image: np.ndarray, bits: int = 16) -> np.ndarray:
+    """16-bit pixels holding ``bits`` of data (from the least significant bit up) as 8-bit: the top 8 of
+    those bits, values above ``2**bits - 1`` at 255. 16 keeps the top byte, as cv_bridge and imread do; a
+    10- or 12-bit camera's frames in a 16-bit encoding (0..4095 for 12 bits) read nearly black that way."""
+    return np.minimum(image >> (bits - 8), 255).astype(np.uint8)
 
 
 class DeviceLost(SourceError):

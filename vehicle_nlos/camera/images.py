@@ -3,7 +3,9 @@
 Every file comes out 8-bit, as from the other sources: cv2.imread itself keeps the top 8 bits of 16-bit
 PNG/TIFF/JPEG 2000 and 10/12-bit AVIF, and maps a Radiance .hdr's floats by 1.0 -> 255 (saturated); a PFM
 and a floating-point TIFF (floats too, which imread refuses to read as 8-bit) are mapped here the same way
-(a float TIFF that holds counts, 0-255, reads white: a fixed scale, as for an .hdr; said once in the log). An animated GIF/APNG is one frame: its first.
+(a float TIFF that holds counts, 0-255, reads white: a fixed scale, as for an .hdr; said once in the log).
+16-bit files of fewer data bits (a 12-bit camera's 0..4095) keep the top 8 of ``bits`` instead
+(`base.to_8bit`). An animated GIF/APNG is one frame: its first.
 """
 
 from __future__ import annotations
@@ -15,7 +17,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from vehicle_nlos.camera.base import Frame, Source
+from vehicle_nlos.camera.base import Frame, Source, check_bits, to_8bit
 from vehicle_nlos.errors import SourceError
 
 # What this OpenCV's imread decodes right in both encodings (checked against FFmpeg's decoders and lossless
@@ -40,10 +42,12 @@ class ImageFolderSource(Source):
 
     name = "images"
 
-    def __init__(self, path: str | Path, *, encoding: str = "mono8", fps: float = 30.0) -> None:
+    def __init__(self, path: str | Path, *, encoding: str = "mono8", fps: float = 30.0, bits: int = 16) -> None:
         super().__init__(encoding=encoding)
         if not fps > 0:
             raise SourceError(f"images: fps must be positive, got {fps!r}")
+        check_bits(bits)
+        self.bits = bits  # of a 16-bit image's (`base.to_8bit`)
         self.path = Path(path)
         self.fps = float(fps)
         self._files: list[Path] = []
@@ -89,13 +93,14 @@ class ImageFolderSource(Source):
         go the way imread takes a Radiance .hdr's, so that all come out alike: to 8-bit colour by 1.0 -> 255,
         then to grey. An integer TIFF (its first directory's SampleFormat, `tiff_sample_format`) is read by imread
         in the source's encoding, which also turns it as its EXIF orientation says (a read as stored does not).
+        A 16-bit image keeps the top 8 of its ``bits`` (imread's own 8-bit read keeps the top byte, ``bits`` 16).
         """
         suffix = file.suffix.lower()
         if suffix not in FLOAT_SUFFIXES or (suffix != ".pfm" and tiff_sample_format(file) not in (None, 3)):
-            return cv2.imread(str(file), self._flag)  # not floats (a TIFF's header says so): one decode
+            return self._read_integer(file)  # not floats (a TIFF's header says so): one decode
         image = cv2.imread(str(file), cv2.IMREAD_UNCHANGED)
         if image is None or image.dtype.kind != "f":  # not floats: imread reads it by its content
-            return None if image is None else cv2.imread(str(file), self._flag)
+            return None if image is None else self._read_integer(file)
         if image.ndim == 3 and image.shape[2] == 4:  # BGRA: the alpha is not the picture
             image = image[..., :3]
         if not self._warned_white and np.mean(image >= 1.0) > 0.5:
@@ -108,6 +113,13 @@ class ImageFolderSource(Source):
         if image.ndim == 3 and self.encoding == "mono8":
             return cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
         return image
+
+    def _read_integer(self, file: Path) -> np.ndarray | None:
+        """An integer image in the source's encoding, 16-bit ones by ``bits``."""
+        if self.bits == 16:
+            return cv2.imread(str(file), self._flag)
+        image = cv2.imread(str(file), self._flag | cv2.IMREAD_ANYDEPTH)
+        return to_8bit(image, self.bits) if image is not None and image.dtype == np.uint16 else image
 
     def _close(self) -> None:
         self._files = []

@@ -113,7 +113,8 @@ def write_images(folder: str | Path, frames: Iterable[np.ndarray], ext: str = ".
 def write_bag(path: str | Path, frames: Iterable[np.ndarray], fps: float, *, topic: str = "/camera/image_raw",
               storage: str = "sqlite3", compressed: bool = False, start: float = 1_700_000_000.0,
               frame_id: str = "camera") -> Path:
-    """A bag of sensor_msgs/Image (or CompressedImage, JPEG) with header stamps.
+    """A bag of sensor_msgs/Image (or CompressedImage, JPEG) with header stamps: mono8, bgr8 or, for
+    uint16 frames, mono16.
 
     ``storage``: 'sqlite3' or 'mcap' (a rosbag2 folder), 'ros1' (a .bag file) or 'ros1_mcap' (an MCAP
     file of ROS 1 messages, as ``mcap convert`` makes of a .bag).
@@ -136,10 +137,10 @@ def write_bag(path: str | Path, frames: Iterable[np.ndarray], fps: float, *, top
         if compressed:
             ok, buf = cv2.imencode(".jpg", f, [cv2.IMWRITE_JPEG_QUALITY, 95])
             return T[msgtype](header=header, format="jpeg", data=buf.ravel())
-        enc = "mono8" if f.ndim == 2 else "bgr8"
-        f = np.ascontiguousarray(f)
+        enc = ("mono16" if f.dtype == np.uint16 else "mono8") if f.ndim == 2 else "bgr8"
+        f = np.ascontiguousarray(f, dtype="<u2" if f.dtype == np.uint16 else np.uint8)
         return T[msgtype](header=header, height=f.shape[0], width=f.shape[1], encoding=enc, is_bigendian=0,
-                          step=f.strides[0], data=f.reshape(-1))
+                          step=f.strides[0], data=f.reshape(-1).view(np.uint8))
 
     if storage == "ros1_mcap":
         from mcap.writer import Writer as McapWriter
