@@ -509,6 +509,39 @@ def test_16_bit_frames_of_a_12_bit_camera_are_read_by_their_data_bits(tmp_path):
         source_for_path(folder, bits=8)
 
 
+def test_a_topic_with_two_publishers_is_read_as_one_stream_and_said(tmp_path, caplog):
+    """A ROS 1 bag keeps a connection per publisher (callerid): two cameras on one topic are interleaved
+    in stamp order, which a replay cannot tell from one camera; the log says so."""
+    import logging
+
+    from rosbags.rosbag1 import Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    store = get_typestore(Stores.ROS1_NOETIC)
+    T = store.types
+    img = np.full((H, W), 100, np.uint8)
+    with Writer(tmp_path / "two.bag") as w:
+        conns = [w.add_connection("/cam", "sensor_msgs/msg/Image", typestore=store, callerid=who)
+                 for who in ("/a", "/b")]
+        for k in range(4):
+            t = 1_000_000_000 + k * 33_333_333
+            stamp = T["builtin_interfaces/msg/Time"](sec=t // 10**9, nanosec=t % 10**9)
+            msg = T["sensor_msgs/msg/Image"](header=T["std_msgs/msg/Header"](seq=k, stamp=stamp, frame_id="c"),
+                                             height=H, width=W, encoding="mono8", is_bigendian=0, step=W,
+                                             data=img.ravel())
+            w.write(conns[k % 2], t, store.serialize_ros1(msg, "sensor_msgs/msg/Image"))
+    with caplog.at_level(logging.WARNING), source_for_path(tmp_path / "two.bag", topic="/cam", fps=30.0) as src:
+        seqs = [f.seq for f in iter(src.read, None)]
+    assert seqs == [0, 1, 2, 3]
+    said = [r.getMessage() for r in caplog.records if "connections" in r.getMessage()]
+    assert len(said) == 1 and "/cam has 2 connections in the bag (/a, /b)" in said[0]
+    caplog.clear()
+    with caplog.at_level(logging.WARNING), source_for_path(write_bag(tmp_path / "one", [img] * 2, 30.0),
+                                                           topic="/camera/image_raw", fps=30.0) as src:
+        assert len(list(iter(src.read, None))) == 2
+    assert not [r for r in caplog.records if "connections" in r.getMessage()]
+
+
 def test_bag_errors_are_clear(tmp_path, frames):
     with pytest.raises(SourceError, match="no such bag"):
         source_for_path(tmp_path / "none.bag", topic="/camera/image_raw").open()

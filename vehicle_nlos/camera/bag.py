@@ -222,6 +222,10 @@ class BagSource(Source):
             reader.close()
             raise SourceError(f"{self.path}: topic {self.topic!r} has type {bad[0]} "
                               f"(expected {IMAGE} or {COMPRESSED})", key="topic")
+        if len(conns) > 1:  # a ROS 1 bag's publishers (callerids); rosbag2's recordings of one topic
+            who = sorted({getattr(getattr(c, "ext", None), "callerid", None) or f"connection {c.id}" for c in conns})
+            self.log.warning("%s: topic %s has %d connections in the bag (%s): their frames are taken as one "
+                             "stream, in stamp order", self.path, self.topic, len(conns), ", ".join(who))
         self._reader = reader
         self._frames = self._iter(reader, conns)
 
