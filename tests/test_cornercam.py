@@ -217,6 +217,43 @@ def test_too_little_to_see_is_invalid_not_clear():
     assert "learnt" in fresh.update(*synthetic_residual(rng, full, TARGETS["broad"]), full).reason
 
 
+def test_a_region_without_pixel_noise_is_blind_not_clear():
+    """A floor clipped at 255 by glare (or at 0, or frozen) while the rest of the image is tracked: the
+    background learns the clipped values, the residual is exactly 0, and a profile of zeros was valid (a
+    replay said CLEAR through a pedestrian's emergence). A frame whose own per-pixel noise is far below an
+    8-bit pixel's rounding noise is invalid, saying why; live noise makes it valid again at once."""
+    rng = np.random.default_rng(8)
+    inf = cc.CornerInference(n_bearings=N)
+    full = observation_counts(rng)
+    for _ in range(inf.warmup_frames + 1):
+        p = inf.update(*synthetic_residual(rng, full, TARGETS["broad"]), full)
+    assert p.valid
+    clipped = np.zeros((N_RHO, N_PSI), np.float32)
+    p = inf.update(clipped, full > 0, full)
+    assert not p.valid and np.all(np.isnan(p.x)) and "no pixel noise" in p.reason, p.reason
+    half = clipped.copy()  # a quarter of the rows clipped: the rest still has noise
+    values, mask = synthetic_residual(rng, full, TARGETS["broad"])
+    half[N_RHO // 4:] = values[N_RHO // 4:]
+    assert inf.update(half, mask, full).valid
+    assert inf.update(*synthetic_residual(rng, full, TARGETS["broad"]), full).valid
+
+
+def test_without_a_prior_on_the_bin_noise_unseen_bins_take_the_typical_bins():
+    """``bin_prior_frames`` 0 (allowed): a psi group never seen had 0 / 0 for its noise, the profile was
+    NaN and marked valid, and every later one NaN (the gain is kept while the counts stay)."""
+    rng = np.random.default_rng(9)
+    inf = cc.CornerInference(n_bearings=N, bin_prior_frames=0)
+    full = observation_counts(rng)
+    part = full.copy()
+    part[:, N_PSI // 2:] = 0  # half the bearings' floor not seen yet
+    for _ in range(inf.warmup_frames + 1):
+        p = inf.update(*synthetic_residual(rng, part, TARGETS["broad"]), part)
+    assert p.valid and np.all(np.isfinite(p.x)) and np.all(np.isfinite(p.std))
+    for _ in range(3):
+        p = inf.update(*synthetic_residual(rng, full, TARGETS["broad"]), full)
+    assert p.valid and np.all(np.isfinite(p.x))
+
+
 def test_node_shells_chain_patch_to_profile_and_pass_invalid_on():
     """background -> corner_inference on the real executor, parameters from launch/params (= the defaults)."""
     from pathlib import Path

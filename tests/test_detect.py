@@ -234,6 +234,22 @@ def test_invalid_profiles_from_a_pipeline_still_warming_up_are_startup():
     assert dets[-1].level == L
 
 
+def test_profiles_of_another_number_of_bins_restart_the_detector():
+    """The bins changed mid-run (another corner_inference on the topic): the detector kept a per-bin array
+    of the old size, and a ValueError escaped the node; it warms up again on the new bins."""
+    first = make_profiles(None, 90)
+    det = Detector(DetectorConfig())
+    assert [det.update(p) for p in first][-1].level == L
+    coarse = np.linspace(BEARINGS[0], BEARINGS[-1], 30)
+    later = [BearingProfile(stamp=p.stamp + 3.0, seq=p.seq + 90, bearings_deg=coarse,
+                            x=np.interp(coarse, BEARINGS, p.x), std=np.interp(coarse, BEARINGS, p.std),
+                            noise=p.noise, n_pixels=p.n_pixels, quality=p.quality)
+             for p in make_profiles(None, 90, seed=1)]
+    dets = [det.update(p) for p in later]
+    assert dets[0].level == U and dets[0].faults & Fault.STARTUP
+    assert dets[-1].level == L
+
+
 def test_startup_is_unavailable_then_clear():
     cfg = DetectorConfig()
     dets = run(make_profiles(None, 60), cfg)

@@ -242,6 +242,38 @@ def test_damaged_frames_are_survived_reported_and_unavailable(tmp_path: Path) ->
     assert all(v == "UNAVAILABLE" for t, v in levels.items() if 70 / 30 <= t <= 72 / 30)
 
 
+def test_glare_that_clips_the_floor_is_unavailable_never_clear(tmp_path: Path) -> None:
+    """From 2.5 s the floor of the observation region is at 255 (sun glare; the rest of the image, tracked,
+    unchanged): the background learnt the clipped floor and the residual was exactly 0, whose profile said
+    CLEAR from ~3.8 s on. Blind: UNAVAILABLE with REGION_SMALL (`cornercam`: no pixel noise)."""
+    from vehicle_nlos import drive as drive_format
+
+    H = drive_format.load(DRIVE).image_to_ground
+    cap = cv2.VideoCapture(str(DRIVE.parent / "video.mp4"))
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    for k in range(150):
+        ok, img = cap.read()
+        assert ok
+        g = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+        if k == 0:
+            v, u = np.mgrid[0:g.shape[0], 0:g.shape[1]]
+            p = H @ np.stack([u.ravel(), v.ravel(), np.ones(u.size)])
+            X, Y = p[0] / p[2], p[1] / p[2]
+            front = p[2] * np.sign((H @ [g.shape[1] / 2, g.shape[0] - 1, 1])[2]) > 0  # geometry: the sign of w
+            floor = ((X > -0.05) & (Y < 0.05) & (np.hypot(X, Y) < 3.05) & front).reshape(g.shape)
+        if k >= 75:
+            g[floor] = 255
+        cv2.imwrite(str(folder / f"{k:05d}.png"), g)
+    doc = yaml.safe_load(DRIVE.read_text())
+    (tmp_path / "drive.yaml").write_text(yaml.safe_dump({**doc, "video": "frames"}))
+    result = replay(tmp_path / "drive.yaml", keep_messages=True)
+    assert any(d.level == msgs.AlertLevel.CLEAR for d in result.detections if d.stamp < 2.5)  # it saw before
+    blind = [d for d in result.detections if d.stamp >= 2.5]
+    assert blind and all(d.level == msgs.AlertLevel.UNAVAILABLE for d in blind)
+    assert all(d.faults & msgs.Fault.REGION_SMALL for d in blind if d.stamp > 3.5)
+
+
 def test_a_failed_replay_into_a_used_folder_leaves_no_mix_of_two_runs(tmp_path: Path, capsys) -> None:
     """--out of an earlier run: a drive whose frames cannot be opened fails before anything there is
     touched (its recording.mcap was emptied); one whose frames are all unreadable replays, says so with

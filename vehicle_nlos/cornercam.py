@@ -73,6 +73,14 @@ and 8/24 in time either way. Other lengths (committed, starts, ``--reseed
 frames' 4/15, 16/60, 3/15 and 30 frames' 3/15, 12/60, 1/15 (all clean): the
 shorter, the more in time on the whole, with one run's noise on top.
 
+A profile is also invalid when the frame's own per-pixel noise estimate is
+below ``MIN_FRAME_NOISE_VAR``, a hundredth of an 8-bit pixel's rounding noise:
+more than half of the cells carry no live pixel noise, so the floor is clipped
+(glare at 255 while the rest of the image is tracked), black or frozen. The
+background learns such a floor and its residual is exactly 0, a profile of
+zeros that read CLEAR through a pedestrian's emergence (tests/test_replay.py).
+No camera's pixels are that quiet; every committed drive decides as before.
+
 Two standard deviations. ``std = kappa sqrt(diag(Sigma F Sigma))`` is the
 spread the noise gives the MAP estimate itself; ``posterior_std = kappa
 sqrt(diag Sigma)`` is the Bayesian one (eq. 3.5), calibrated when hidden
@@ -113,6 +121,9 @@ from vehicle_nlos.geometry import HALF_PI, psi_bin_centres
 from vehicle_nlos.stats import CHI2_1_MEDIAN, median
 
 QUANTISATION_VAR = 1.0 / 12.0  # an 8-bit pixel's rounding noise: no camera's noise variance is below it
+# a frame whose per-pixel noise estimate is below this has no live pixel noise in most of its cells: the floor
+# is clipped (glare at 255, black at 0) or painted over, and a penumbra of ~0.1% cannot show there
+MIN_FRAME_NOISE_VAR = QUANTISATION_VAR / 100.0
 NOISE_SCALES = (1, 2, 4)  # widths, in bearing bins, at which the noise of the psi bins is measured
 
 
@@ -301,7 +312,8 @@ class CornerInference:
         return self._A
 
     def _update_noise(self, values: np.ndarray, w: np.ndarray, c: np.ndarray, s: np.ndarray, dt: float,
-                      gain: float) -> None:
+                      gain: float) -> float | None:
+        """Update ``lam`` from this frame; return the frame's own estimate (None: too few cells to tell)."""
         # a rotating strided subset of at most noise_cells cells: O(1) per frame, every cell in turn
         size = values.size
         stride = max(1, -(-size // self.noise_cells))
@@ -312,17 +324,18 @@ class CornerInference:
         ci = c[col]
         usable = (wi > 0) & (wi < ci)  # a cell alone in its psi bin has no deviation from the bin mean
         if np.count_nonzero(usable) < 16:
-            return
+            return None
         wi, ci, col = wi[usable], ci[usable], col[usable]
         d = values.ravel()[idx[usable]] - s[col] / ci  # the model depends on psi only: the bin mean removes it
         # E[w d^2] = lambda (1 - w / c): the bin mean contains the cell itself
         lam_t = median(wi * d * d / (1.0 - wi / ci)) / CHI2_1_MEDIAN / gain
         if not (lam_t > 0 and math.isfinite(lam_t)):
-            return
+            return lam_t
         # running mean of the first estimates, then an exponential average (no weight stuck on frame 1)
         self._noise_n += 1
         a = max(1.0 - math.exp(-max(dt, 0.0) / self.noise_time_constant_s), 1.0 / self._noise_n)
         self.lam = lam_t if self.lam is None else self.lam + a * (lam_t - self.lam)
+        return lam_t
 
     def _groups(self, scale: int) -> np.ndarray:
         """Start index of each group of psi bins ``scale`` bearing bins wide."""
@@ -377,7 +390,9 @@ class CornerInference:
         k0 = self.bin_prior_frames
         out = np.zeros(self._n_psi)
         for k, scale in enumerate(NOISE_SCALES):
-            v = (self._qn[k] * self._q[k] + k0 * self._pooled) / (self._qn[k] + k0)
+            n = self._qn[k] + k0
+            # a group never observed has no history of its own: the typical bin's (0 / 0 with k0 = 0)
+            v = np.where(n > 0, (self._qn[k] * self._q[k] + k0 * self._pooled) / np.maximum(n, 1e-300), self._pooled)
             np.maximum(out, np.repeat(v, np.diff(np.r_[self._groups(scale), self._n_psi])), out=out)
         return np.maximum(out, QUANTISATION_VAR)  # frozen or duplicated frames must not give infinite weight
 
@@ -407,7 +422,11 @@ class CornerInference:
         if n_pixels is None:
             n_pixels = int(c.sum())
         s = np.einsum("ij,ij->j", w, values).astype(np.float64)  # per-bin sums of pixel residuals
-        self._update_noise(values, w, c, s, dt, noise_gain)
+        lam_t = self._update_noise(values, w, c, s, dt, noise_gain)
+        if lam_t is not None and not lam_t >= MIN_FRAME_NOISE_VAR and math.isfinite(noise_gain) and noise_gain > 0:
+            # most cells carry no pixel noise (saturated, black or painted-over floor): blind, not "nothing there"
+            return self.invalid(n_pixels, f"no pixel noise in the region (per-pixel variance {lam_t:.2g}): "
+                                "saturated, black or frozen floor")
         self._update_bin_noise(c, s, dt)
         if n_pixels < self.min_pixels or self.lam is None or self._pooled is None:
             reason = f"only {n_pixels} pixels" if n_pixels < self.min_pixels else "noise not estimated yet"

@@ -505,6 +505,9 @@ class Detector:
         if shapes_ok and (self._bearings is None or self._bearings.shape != b.shape):
             self._bearings = b.copy()
             self._reset_filter(startup=True)
+            self._reliable = None  # per bin of the old profile: the new one's are learnt again
+            self._maxima.clear()
+            self._track = None
             self._null_x = _NullScale(self.cfg.null_time_constant_s, 0)
             self._null_d = _NullScale(self.cfg.null_time_constant_s, _SMOOTH_BINS)
             self._null_n = _NullScale(self.cfg.null_time_constant_s, _SMOOTH_BINS)

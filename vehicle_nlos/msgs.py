@@ -42,7 +42,7 @@ class Fault(enum.IntFlag):
     NO_FRAMES = 1 << 0  # camera dropped or stalled
     CORRUPT_FRAME = 1 << 1
     STAB_LOST = 1 << 2
-    REGION_SMALL = 1 << 3  # too few observation pixels to see anything
+    REGION_SMALL = 1 << 3  # too few observation pixels to see anything (or most without pixel noise: clipped)
     BACKGROUND_RESET = 1 << 4  # global change, background re-initialising
     CAN_SEND = 1 << 5  # frames could not be sent
     STARTUP = 1 << 6  # warming up
