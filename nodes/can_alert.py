@@ -36,7 +36,8 @@ class CanAlert(Node):
         "interface": Param("virtual", "python-can interface ('' = python-can config: can.rc, CAN_INTERFACE)",
                            choices=("", *sorted(set(can.VALID_INTERFACES) - set(REFUSED_INTERFACES)))),
         "channel": Param("", "python-can channel, e.g. can0 ('' = python-can config / interface default)"),
-        "bitrate": Param(500000, "bit rate in bit/s (0 = interface default)", min=0, max=8_000_000),
+        "bitrate": Param(0, "bit rate in bit/s (0 = python-can config: can.rc / CAN_BITRATE, else the interface "
+                         "default)", min=0, max=8_000_000),
         "can_log": Param("", "write every frame sent to this candump -L log ('' = none)"),
         "detection_timeout_s": Param(0.2, "no detection for this long (or 2.5 frame spacings, if longer) -> "
                                      "UNAVAILABLE", min=0.01, max=10.0),

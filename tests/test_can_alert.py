@@ -160,8 +160,8 @@ def test_detection_timeout_gives_unavailable_then_recovers(codec):
     assert {v for t, v in levels.items() if t >= 1.3} == {"UNAVAILABLE"}
     assert rec.statuses()[-1][1]["FAULT_NO_FRAMES"] == 1 and rec.statuses()[-1][1]["FRAME_RATE"] == 0
     logic.on_detection(det(2.0), 2.0)  # back: an immediate CLEAR frame stamped with the camera frame
-    assert rec.alerts()[-1] == (2.0, {"ALERT_LEVEL": "CLEAR", "BEARING": 30.0, "BEARING_RATE": -4.0,
-                                      "CONFIDENCE": 90.0})
+    assert rec.alerts()[-1] == (2.0, {"ALERT_LEVEL": "CLEAR", "BEARING": 0.0, "BEARING_RATE": 0.0,
+                                      "CONFIDENCE": 90.0})  # no target: no bearing (the DBC)
 
 
 def test_a_silent_cameras_placeholders_are_no_frames_at_zero_rate(codec):
@@ -474,6 +474,28 @@ def test_camera_dropout_keeps_the_heartbeat_and_says_unavailable(tmp_path):
     assert {sig["ALERT_LEVEL"] for t, sig in alerts if t > 6.0 + 1e-6} == {"CLEAR"}
     assert any(s.faults & Fault.NO_FRAMES for s in statuses if 4.3 < s.stamp < 6.0)
     assert any(sig["FAULT_NO_FRAMES"] for t, sig in decode_log(log, "NLOS_STATUS") if 4.3 < t < 6.0)
+
+
+@pytest.mark.parametrize("case", ["3 fps", "dropout"])
+def test_the_logs_heartbeat_stays_within_a_consumers_timeout_window(tmp_path, case, capsys):
+    """A periodic frame took its camera frame's stamp when that frame came within the last whole cycle, so
+    two consecutive frames could be stamped up to two cycles apart, and `listen --log` (a window of 1.5
+    cycles) reported timeouts in a log sent on every tick: a 3 fps drive, a 30 fps one across a dropout.
+    Within half a cycle the gaps stay under 1.5 cycles; at 30 fps every stamp is still a frame's."""
+    from vehicle_nlos import cli
+
+    if case == "3 fps":
+        dets = [Detection(stamp=k / 3, seq=k, level=AlertLevel.CLEAR, n_pixels=50000, noise=1.4,
+                          stab_state=StabState.TRACKING) for k in range(15)]
+    else:
+        dets = drive(6.0, skip=lambda t: 2.0 <= t < 3.03)
+    log, _ = run_node(tmp_path, dets)
+    times = [t for t, _ in decode_log(log, "NLOS_ALERT")]
+    assert max(b - a for a, b in zip(times, times[1:])) < 0.15
+    assert cli.main(["listen", "--log", str(log)]) == 0, capsys.readouterr().out
+    if case == "dropout":
+        stamps = {d.stamp for d in dets}
+        assert all(any(abs(t - f) < 1e-6 for f in stamps) for t in times if t < 2.0 or t > 3.2)  # log: 1 us
 
 
 def test_two_replays_write_byte_identical_logs(tmp_path):

@@ -268,6 +268,29 @@ def test_bus_from_python_can_config(monkeypatch):
     bus.shutdown()
 
 
+def test_the_nodes_default_bitrate_leaves_python_cans_config_its_say(monkeypatch):
+    """can_alert's bitrate defaulted to 500000, which replaced a can.rc bitrate of 250000: on a 250 kbit/s
+    vehicle bus an adapter that takes the bitrate (pcan, kvaser, slcan) would have disturbed the bus."""
+    from can.interfaces.virtual import VirtualBus
+
+    from vehicle_nlos.nodes.can_alert import CanAlert
+
+    opened: dict = {}
+    real = VirtualBus.__init__
+
+    def spy(self, channel=None, **kwargs) -> None:
+        opened.update(kwargs)
+        real(self, channel, **kwargs)
+
+    monkeypatch.setattr(VirtualBus, "__init__", spy)
+    monkeypatch.setitem(can.rc, "interface", "virtual")
+    monkeypatch.setitem(can.rc, "bitrate", 250000)
+    open_bus("", "rc-bitrate", CanAlert.PARAMS["bitrate"].default).shutdown()
+    assert opened["bitrate"] == 250000
+    open_bus("", "rc-bitrate", 125000).shutdown()  # a bitrate given wins
+    assert opened["bitrate"] == 125000
+
+
 def test_a_multicast_interface_is_refused_however_it_is_configured(monkeypatch):
     """udp_multicast sends every frame to an IP multicast group: never opened, whether named as the
     interface parameter or taken from python-can's config."""
@@ -331,6 +354,19 @@ def test_a_bus_that_comes_back_is_used_within_one_alert_cycle():
             sent.append(t)
     assert not [t for t in sent if 0.5 <= t < 2.5] and min(t for t in sent if t >= 2.5) <= 2.6 + 1e-9
     assert bus.attempts >= 15  # still tried on (nearly) every cycle of the outage
+    sender.close()
+
+
+def test_a_bus_that_keeps_failing_is_tried_on_every_tick_of_the_executors_clock():
+    """Ticks at n x 0.1 s as the executor makes them (not rounded): 0.1 * n + 0.1 is sometimes a hair
+    above 0.1 * (n + 1), and 6 of 100 ticks fell just before the retry time and were skipped."""
+    bus = FailingBus(open_bus("virtual", "every-tick"))
+    bus.failing = True
+    sender = ResilientSender(lambda: bus, reopen_after=10**9)
+    frame = can.Message(arbitration_id=0x2A0, data=bytes(8), is_extended_id=False)
+    for n in range(1, 101):
+        sender.send(frame, n * 0.1)
+    assert bus.attempts == 100 and sender.stats.skipped == 0
     sender.close()
 
 

@@ -186,6 +186,45 @@ def test_listen_live_on_a_virtual_bus(codec, capsys, caplog):
     assert "a bus inside one process" in caplog.text
 
 
+def test_error_frames_on_the_bus_do_not_hide_a_dead_sender(capsys):
+    """Live: the timeouts were looked for only when nothing arrived; error frames every 10 ms (a bus in
+    trouble, which SocketCAN passes on) kept that from happening, and a dead sender went unreported."""
+    channel, stop = "listen-errors", threading.Event()
+
+    def flood() -> None:
+        bus = can.Bus(interface="virtual", channel=channel)
+        while not stop.is_set():
+            bus.send(can.Message(is_error_frame=True, arbitration_id=0x4, data=bytes(8), is_extended_id=True))
+            time.sleep(0.01)
+        bus.shutdown()
+
+    sender = threading.Thread(target=flood)
+    sender.start()
+    try:
+        rc = cli.main(["listen", "--interface", "virtual", "--channel", channel, "--duration", "1", "--json"])
+    finally:
+        stop.set()
+        sender.join()
+    rows = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    assert rc == 1 and {r["message"] for r in rows if r["event"] == "timeout"} == {"NLOS_ALERT", "NLOS_STATUS"}
+
+
+def test_a_log_without_one_message_or_where_it_starts_late_is_a_timeout(codec, tmp_path, capsys):
+    """--log: a message's window opens at the log's first frame (it was opened by its own first frame, so
+    a log without NLOS_STATUS, or whose NLOS_STATUS began 3 s in, read as clean)."""
+    for name, first_status in (("none", None), ("late", 3.0)):
+        b = LogBuilder(codec, tmp_path / f"{name}.log")
+        for i in range(50):
+            b.alert(0.1 * i, "CLEAR")
+            if first_status is not None and 0.1 * i >= first_status and i % 2 == 0:
+                b.frame(0.1 * i, "NLOS_STATUS", STATUS)
+        b.close()
+        assert cli.main(["listen", "--log", str(tmp_path / f"{name}.log"), "--json"]) == 1, name
+        rows = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+        timeouts = [r for r in rows if r["event"] == "timeout"]
+        assert [r["message"] for r in timeouts] == ["NLOS_STATUS"], (name, rows)
+
+
 def test_receiver_rejects_implausible_frames_whole(codec):
     """Frames with a good CRC but an impossible content are rejected, nothing of them applied."""
     data_id = codec.message("NLOS_ALERT").dbc.attributes["E2EDataID"].value

@@ -4,7 +4,8 @@ can_alert:
   ros__parameters:
     interface: virtual        # replay default; the vehicle launch file sets socketcan. '' = python-can config
     channel: ""               # e.g. can0; '' = python-can config (CAN_CHANNEL, can.rc) or interface default
-    bitrate: 500000           # bit/s; ignored by virtual and socketcan (set with `ip link`)
+    bitrate: 0                # bit/s; 0 = python-can config (CAN_BITRATE, can.rc) or the interface's default;
+                              # ignored by virtual and socketcan (set with `ip link`)
     can_log: ""               # candump -L log of every frame sent, stamped with its camera frame's drive time in replay
     detection_timeout_s: 0.2  # no detection for this long (or 2.5 frame spacings, if longer) -> UNAVAILABLE + FAULT_NO_FRAMES
     fault_hold_s: 0.5         # after a send failure: FAULT_CAN_SEND for this long (UNAVAILABLE instead of CLEAR)

@@ -29,18 +29,21 @@ Rules (shared/spec/can-alerts.md):
   APPROACHING back for 0.5 s).
 - Every frame is stamped with the drive time of the camera frame it reports
   (shared/spec/can-alerts.md, Replay logs): the last detection's stamp
-  (``Detection.stamp``) when that frame came within the last alert cycle, so a
-  frame sent on a level change carries the stamp of the camera frame whose
-  detection changed it, and a periodic one that of the latest frame at or
-  before its tick (the deterministic executor holds a tick due at a frame's
-  stamp until that frame has been through; at 25 fps a tick at 0.1 s reports
-  the frame of 0.08 s). When no frame came within the cycle (a camera that
-  stalled, a 3 fps drive between its frames, startup) the frame is a heartbeat
-  of the state at its tick and carries the tick time ``now``, so that the
-  stamps of consecutive NLOS_ALERT frames are never more than two cycles
-  apart. ``now`` is the executor clock: drive time in replay, live the
-  monotonic clock, the live cameras' time base. Nothing here reads a clock of
-  its own, so two replays give identical frames and stamps.
+  (``Detection.stamp``) when that frame came within the last half alert
+  cycle, so a frame sent on a level change carries the stamp of the camera
+  frame whose detection changed it, and a periodic one that of the latest
+  frame at or before its tick (the deterministic executor holds a tick due at
+  a frame's stamp until that frame has been through; at 25 fps a tick at 0.1 s
+  reports the frame of 0.08 s). When no frame came within that half cycle (a
+  camera that stalled or dropped frames, a drive below 20 fps between its
+  frames, startup) the frame is a heartbeat of the state at its tick and
+  carries the tick time ``now``, so that the stamps of consecutive NLOS_ALERT
+  frames are less than 1.5 cycles apart, the window within which a consumer
+  (`listen`) expects the next frame; within a whole cycle they could be two
+  cycles apart, and a log sent on every tick read as timed out. ``now`` is the
+  executor clock: drive time in replay, live the monotonic clock, the live
+  cameras' time base. Nothing here reads a clock of its own, so two replays
+  give identical frames and stamps.
 - COUNTER advances once per frame that went out (per message); a frame that
   failed is dropped, not queued.
 - FRAME_RATE is the frames processed in the last ``rate_window_s`` per second
@@ -78,7 +81,7 @@ from dataclasses import dataclass
 import can
 
 from vehicle_nlos.can.codec import Codec, next_counter
-from vehicle_nlos.msgs import AlertLevel, CanStatus, Detection, Fault, StabState
+from vehicle_nlos.msgs import TARGET_LEVELS, AlertLevel, CanStatus, Detection, Fault, StabState
 
 ALERT = "NLOS_ALERT"
 STATUS = "NLOS_STATUS"
@@ -271,12 +274,12 @@ class CanAlertLogic:
     def _send_alert(self, now: float) -> None:
         level, _ = self.assess(now, ALERT)
         det = self._det
-        if level == AlertLevel.UNAVAILABLE or det is None:
-            bearing = rate = confidence = 0.0
-        else:
-            bearing = self._clip(ALERT, "BEARING", _finite(det.bearing_deg))
-            rate = self._clip(ALERT, "BEARING_RATE", _finite(det.bearing_rate_dps))
+        bearing = rate = confidence = 0.0
+        if level != AlertLevel.UNAVAILABLE and det is not None:
             confidence = self._clip(ALERT, "CONFIDENCE", 100.0 * _finite(det.confidence))
+            if level in TARGET_LEVELS:  # the DBC: BEARING is meaningful only with a target, 0 otherwise
+                bearing = self._clip(ALERT, "BEARING", _finite(det.bearing_deg))
+                rate = self._clip(ALERT, "BEARING_RATE", _finite(det.bearing_rate_dps))
         signals = {"ALERT_LEVEL": int(level), "BEARING": bearing, "BEARING_RATE": rate, "CONFIDENCE": confidence}
         self._tried_level = level  # a failed change is not retried per detection: the next tick sends it
         self._send(ALERT, signals, now)
@@ -284,7 +287,7 @@ class CanAlertLogic:
     def _stamp(self, now: float) -> float:
         """The drive time of the camera frame a frame sent at ``now`` reports (module doc)."""
         det = self._det
-        if det is not None and now - self._cycle_s < det.stamp <= now:
+        if det is not None and now - self._cycle_s / 2 < det.stamp <= now:
             return det.stamp
         return now
 

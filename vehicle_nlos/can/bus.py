@@ -73,6 +73,7 @@ class SendStats:
     last_error: str = ""
 
 
+_RETRY_SLACK_S = 1e-6  # n * 0.1 + 0.1 is not always <= (n + 1) * 0.1 in floating point
 WARN_EVERY_S = 10.0  # while sends keep failing, a warning this often (the others at DEBUG)
 
 
@@ -110,7 +111,7 @@ class ResilientSender:
 
     def send(self, msg: can.Message, now: float) -> bool:
         """Send ``msg``; False (and counted) if it failed or was skipped while backing off."""
-        if now < self._retry_at:
+        if now < self._retry_at - _RETRY_SLACK_S:  # a tick due at the retry time is tried, rounding aside
             self.stats.skipped += 1
             return False
         try:

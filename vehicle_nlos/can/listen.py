@@ -86,10 +86,18 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         if args.log is not None:
+            last = None
             for msg in read_log(args.log, on_malformed=skip):
+                if last is None:  # the log's first frame starts every message's window (a silent one times out)
+                    receiver.start(msg.timestamp)
+                last = msg.timestamp
                 if is_data_frame(msg):
                     out.write(receiver.feed(msg.timestamp, msg.arbitration_id, bytes(msg.data),
                                             is_extended_id=msg.is_extended_id))
+                else:  # an error or remote frame still moves the clock
+                    out.write(receiver.check_timeouts(msg.timestamp))
+            if last is not None:
+                out.write(receiver.check_timeouts(last))
         else:
             _listen_live(args, receiver, out)
     except BrokenPipeError:  # e.g. piped into `head`
@@ -117,11 +125,11 @@ def _listen_live(args: argparse.Namespace, receiver: AlertReceiver, out: _Printe
     try:
         while time.monotonic() < end:
             msg = bus.recv(timeout=poll)
-            if msg is None:
-                out.write(receiver.check_timeouts(time.time()))
-            elif is_data_frame(msg):  # arrival time: interfaces' stamps differ
+            if msg is not None and is_data_frame(msg):  # arrival time: interfaces' stamps differ
                 out.write(receiver.feed(time.time(), msg.arbitration_id, bytes(msg.data),
                                         is_extended_id=msg.is_extended_id))
+            else:  # nothing, or an error / remote frame (a flood of them must not hide a dead sender)
+                out.write(receiver.check_timeouts(time.time()))
     except KeyboardInterrupt:
         pass
     finally:
