@@ -19,7 +19,7 @@ from pathlib import Path
 import can
 
 from vehicle_nlos.can.alerts import ALERT, STATUS, AlertConfig, CanAlertLogic
-from vehicle_nlos.can.bus import REFUSED_INTERFACES, ResilientSender, open_bus
+from vehicle_nlos.can.bus import REFUSED_INTERFACES, ResilientSender, configured_channel, open_bus
 from vehicle_nlos.can.codec import Codec
 from vehicle_nlos.errors import ConfigError
 from vehicle_nlos.msgs import Detection
@@ -57,7 +57,7 @@ class CanAlert(Node):
         self.check()
         codec = Codec()
         iface, channel, bitrate = self.param("interface"), self.param("channel"), self.param("bitrate")
-        self.writer = self._open_log(self.param("can_log"), channel or "vcan0")
+        self.writer = self._open_log(self.param("can_log"), configured_channel(iface, channel))
         self.sender = ResilientSender(lambda: open_bus(iface, channel, bitrate),
                                       send_timeout_s=self.param("send_timeout_s"), log=self.log)
         config = AlertConfig(detection_timeout_s=self.param("detection_timeout_s"),

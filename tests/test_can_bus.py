@@ -13,11 +13,13 @@ import can
 import pytest
 
 from vehicle_nlos.can.alerts import AlertConfig, CanAlertLogic
-from vehicle_nlos.can.bus import BusUnavailable, ResilientSender, open_bus
+from vehicle_nlos.can.bus import BusUnavailable, ResilientSender, configured_channel, open_bus
 from vehicle_nlos.can.codec import COUNTER_MODULO, Codec
 from vehicle_nlos.can.receiver import BAD_CRC, COUNTER_REPEATED, COUNTER_SKIPPED, TIMEOUT, UPDATE, AlertReceiver
 from vehicle_nlos.errors import CanError, ParameterError
 from vehicle_nlos.msgs import AlertLevel, Detection, Fault
+from vehicle_nlos.nodes.can_alert import CanAlert
+from vehicle_nlos.runtime import DeterministicExecutor
 
 IDS = (0x2A0, 0x2A1)
 
@@ -273,8 +275,6 @@ def test_the_nodes_default_bitrate_leaves_python_cans_config_its_say(monkeypatch
     vehicle bus an adapter that takes the bitrate (pcan, kvaser, slcan) would have disturbed the bus."""
     from can.interfaces.virtual import VirtualBus
 
-    from vehicle_nlos.nodes.can_alert import CanAlert
-
     opened: dict = {}
     real = VirtualBus.__init__
 
@@ -291,6 +291,22 @@ def test_the_nodes_default_bitrate_leaves_python_cans_config_its_say(monkeypatch
     assert opened["bitrate"] == 125000
 
 
+def test_the_can_log_names_the_channel_the_config_gives(monkeypatch, tmp_path):
+    """A candump log names its bus (canplayer replays onto it): with the channel parameter empty it said
+    vcan0 whatever python-can's config named."""
+    monkeypatch.delenv("CAN_CHANNEL", raising=False)
+    monkeypatch.setitem(can.rc, "interface", "virtual")
+    monkeypatch.setitem(can.rc, "channel", "can1")
+    assert configured_channel("", "") == "can1" and configured_channel("virtual", "can2") == "can2"
+    ex = DeterministicExecutor()
+    ex.add_node(CanAlert(params={"interface": "", "channel": "", "can_log": str(tmp_path / "c.log")}))
+    ex.publish("nlos/detection", _detection(0.0))
+    ex.stop()
+    assert (tmp_path / "c.log").read_text().split()[1] == "can1"
+    monkeypatch.delitem(can.rc, "channel")
+    assert configured_channel("", "") == "vcan0"
+
+
 def test_a_multicast_interface_is_refused_however_it_is_configured(monkeypatch):
     """udp_multicast sends every frame to an IP multicast group: never opened, whether named as the
     interface parameter or taken from python-can's config."""
@@ -299,8 +315,6 @@ def test_a_multicast_interface_is_refused_however_it_is_configured(monkeypatch):
     monkeypatch.setenv("CAN_INTERFACE", "udp_multicast")
     with pytest.raises(CanError, match="refused"):
         open_bus()
-    from vehicle_nlos.nodes.can_alert import CanAlert
-
     with pytest.raises(ParameterError, match="interface"):
         CanAlert(params={"interface": "udp_multicast"})
 

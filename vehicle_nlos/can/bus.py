@@ -62,6 +62,18 @@ def open_bus(interface: str = "", channel: str = "", bitrate: int = 0, **kwargs:
         raise CanError(f"cannot open CAN bus {where}: {exc}") from None
 
 
+def configured_channel(interface: str = "", channel: str = "") -> str:
+    """The channel `open_bus` opens for these arguments: ``channel``, else python-can's config's (a candump
+    log names it, and ``canplayer`` replays onto it), else ``vcan0``."""
+    if channel:
+        return channel
+    try:
+        found = can.util.load_config(config={"interface": interface} if interface else {}).get("channel")
+    except (can.CanError, ValueError):
+        found = None
+    return str(found) if found not in (None, "") else "vcan0"
+
+
 @dataclass(slots=True)
 class SendStats:
     """Counts kept by `ResilientSender` (reported on NLOS_STATUS and nlos/can_status)."""
