@@ -150,8 +150,26 @@ class Idle(Node):
     }
 
 
+class SlowStart(Node):
+    """Takes ``start_s`` to start (a device being opened); writes its start and stop into ``marks``."""
+
+    PARAMS = {"start_s": Param(0.0, "on_start duration (s)", min=0.0), "marks": Param("", "file of marks")}
+
+    def _mark(self, what: str) -> None:
+        with open(self.param("marks"), "a") as f:
+            f.write(f"{self.fqn} {what}\n")
+
+    def on_start(self) -> None:
+        self._mark("starting")
+        time.sleep(self.param("start_s"))
+        self._mark("started")
+
+    def on_stop(self) -> None:
+        self._mark("stopped")
+
+
 NODES = {"fake_camera": FakeCamera, "smoother": Smoother, "reporter": Reporter, "slow_consumer": SlowConsumer,
-         "crasher": Crasher, "idle": Idle}
+         "crasher": Crasher, "idle": Idle, "slow_start": SlowStart}
 
 
 def register() -> None:

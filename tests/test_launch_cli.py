@@ -89,6 +89,31 @@ def test_a_second_ctrl_c_while_stopping_does_not_abort_the_shutdown():
     assert "/camera/image_raw" in proc.stdout.read()  # the final statistics: the shutdown ran to its end
 
 
+def test_sigterm_while_the_nodes_start_stops_those_started(tmp_path):
+    """SIGTERM while a node is still in on_start (a camera being opened): the process was killed outright,
+    skipping on_stop of the nodes already started; now they are stopped and the exit status is 143."""
+    marks = tmp_path / "marks"
+    launch = tmp_path / "slow.launch.yaml"
+    mark = f"{{name: marks, value: '{marks}'}}"
+    launch.write_text("launch:\n"
+                      f"- node: {{pkg: nlos_test, exec: slow_start, name: first, param: [{mark}]}}\n"
+                      f"- node: {{pkg: nlos_test, exec: slow_start, name: slow, param: [{mark}, "
+                      "{name: start_s, value: 30.0}]}\n")
+    proc = subprocess.Popen([*RUNNER, "launch", str(launch)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    try:
+        deadline = time.monotonic() + 30
+        while "/slow starting" not in (marks.read_text() if marks.exists() else ""):
+            assert time.monotonic() < deadline and proc.poll() is None, proc.stderr.read()
+            time.sleep(0.02)
+        proc.send_signal(signal.SIGTERM)
+        rc = proc.wait(timeout=20)
+    finally:
+        proc.kill()
+    assert rc == 128 + signal.SIGTERM, proc.stderr.read()
+    assert marks.read_text().splitlines() == ["/first starting", "/first started", "/slow starting", "/first stopped"]
+
+
 def test_print_nodes_with_overrides():
     out = subprocess.run([*RUNNER, "launch", GRAPH, "fps:=12", "camera.seed:=5", "--print"], capture_output=True,
                          text=True, timeout=30)

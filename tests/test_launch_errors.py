@@ -54,6 +54,10 @@ CASES = {
                     "bad boolean 'maybe'"),
     "bad respawn_delay": ("launch:\n- node: {pkg: nlos_test, exec: idle, respawn_delay: -1}\n",
                           "launch[0].node.respawn_delay", "bad respawn_delay"),
+    # inf or 1e10 s: the node's thread died of an OverflowError waiting for it, the node never respawned
+    "endless respawn_delay": ("launch:\n- node: {pkg: nlos_test, exec: idle, respawn_delay: .inf}\n",
+                              "launch[0].node.respawn_delay",
+                              r"bad respawn_delay .inf. \(expected seconds in \[0, 3600"),
     "bad output": ("launch:\n- node: {pkg: nlos_test, exec: idle, output: printer}\n", "launch[0].node.output",
                    "bad output 'printer'"),
     "bad param entry": ("launch:\n- node: {pkg: nlos_test, exec: idle, param: [{name: gain}]}\n",

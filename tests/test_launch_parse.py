@@ -70,6 +70,9 @@ def test_declared_args_for_show_args(tmp_path):
     assert [(a.name, a.default, a.description) for a in args] == [("gain", "2.5", "a gain"), ("mode", None, "")]
     grouped = write(tmp_path, "g.launch.yaml", "launch:\n- arg: {name: a}\n- group:\n  - arg: {name: b, default: '1'}\n")
     assert [(a.name, a.default) for a in declared_args(grouped)] == [("a", None), ("b", "1")]  # b was left out
+    scoped = write(tmp_path, "s.launch.yaml", "launch:\n- group:\n    scoped: true\n    children:\n"
+                   "    - arg: {name: c, default: '2'}\n")  # the group's mapping form (ROS 2 Jazzy's)
+    assert [(a.name, a.default) for a in declared_args(scoped)] == [("c", "2")]
 
 
 def test_parameter_overrides_from_the_command_line(tmp_path):

@@ -122,6 +122,9 @@ def test_a_wildcard_entry_gives_a_node_only_what_it_declares(tmp_path):
     ("idle:\n  ros__parameters: [1, 2]\n", "'ros__parameters' must be a mapping"),
     ("'bad name!':\n  ros__parameters: {a: 1}\n", "bad node name"),
     ("idle:\n  ros__parameters: {a: [{x: 1}]}\n", "scalars only"),
+    # two files run together: the first block was lost without a word (rcl merges them)
+    ("idle:\n  ros__parameters: {gain: 1.0}\nidle:\n  ros__parameters: {count: 2}\n",
+     "key 'idle' twice at line 3"),
 ])
 def test_malformed_param_files_are_one_clear_error(tmp_path, text, message):
     f = tmp_path / "bad.yaml"
@@ -129,6 +132,17 @@ def test_malformed_param_files_are_one_clear_error(tmp_path, text, message):
     with pytest.raises(ParameterError, match=message) as err:
         load_param_file(f)
     assert str(f) in str(err.value)
+
+
+def test_an_integer_list_takes_integers_only_as_an_integer_does():
+    """stabilizer.grid [8, 6] took [8.5, 6] (printed so, and the node truncated it to 8) while an int scalar
+    refuses 720.0; a list declared with a float anywhere is a float list."""
+    grid = Param([8, 6], "cells", type=list, length=2)
+    assert grid.coerce([9, 7]) == [9, 7]
+    for bad in ([8.5, 6], [8.0, 6]):
+        with pytest.raises(ValueError, match="got float"):
+            grid.coerce(bad)
+    assert Param([0, 1.5], "mixed", type=list).coerce([1, 2]) == [1.0, 2.0]
 
 
 def test_missing_param_file(tmp_path):

@@ -6,9 +6,10 @@ import math
 import threading
 import time
 
+import numpy as np
 from graph_nodes import Crasher, FakeCamera, Reporter, SlowConsumer, Smoother
 
-from vehicle_nlos.runtime import ThreadedExecutor
+from vehicle_nlos.runtime import Node, ThreadedExecutor
 
 
 class _GatedCamera(FakeCamera):
@@ -141,3 +142,61 @@ def test_shutdown_is_prompt_and_stops_every_node():
     assert time.monotonic() - asked[0] < 5.0
     assert cam.stopped
     assert not any(t.name.startswith("node/") for t in threading.enumerate())
+
+
+class _DeferThenRaise(Node):
+    """Defers work, then raises, in its first frame's callback."""
+
+    ran_on_stopped: list[bool] = []
+
+    def on_start(self) -> None:
+        self.stopped = False
+        self.create_subscription("camera/image_raw", self.on_image)
+
+    def on_stop(self) -> None:
+        self.stopped = True
+
+    def on_image(self, msg) -> None:
+        self.defer(lambda: _DeferThenRaise.ran_on_stopped.append(self.stopped))
+        raise RuntimeError("after a defer")
+
+
+def test_the_deferred_work_of_a_callback_that_raised_is_dropped_with_its_node(caplog):
+    """The failed instance is stopped: its deferred work ran on it all the same (and, raising, stopped it a
+    second time); the deterministic executor always dropped it."""
+    _DeferThenRaise.ran_on_stopped = []
+    ex = ThreadedExecutor()
+    ex.add_node(FakeCamera("camera", params={"frames": 20, "fps": 200.0, "realtime": True}))
+    ex.add_node(_DeferThenRaise("deferrer"), respawn=True, respawn_delay=0.01)
+    ex.run(until_sources_done=True, handle_signals=False)
+    assert "exception in on_image" in caplog.text
+    assert _DeferThenRaise.ran_on_stopped == []
+
+
+class _SlowTick(Node):
+    """A 0.1 s timer whose third call takes 0.35 s."""
+
+    def on_start(self) -> None:
+        self.calls: list[float] = []
+        self.t0 = time.monotonic()
+        self.create_timer(0.1, self.tick)
+
+    def tick(self) -> None:
+        self.calls.append(time.monotonic() - self.t0)
+        if len(self.calls) == 3:
+            time.sleep(0.35)
+
+
+def test_a_timer_that_fell_behind_skips_the_missed_calls_and_keeps_its_phase():
+    """As rcl's timers: after the slow call the next ones fall on t0 + n x period again (they were put one
+    period after the late call, so a CAN cycle went without its call). Phases are measured against the
+    calls before the slow one, on the live clock: a busy machine delays calls, it does not move them later
+    by the same amount each time, so the median phase offset stays well under a third of the period."""
+    ex = ThreadedExecutor()
+    node = ex.add_node(_SlowTick("ticker"))
+    ex.run(duration_s=1.3, handle_signals=False)
+    before, after = node.calls[:3], node.calls[4:]
+    assert len(after) >= 3, node.calls
+    phase0 = float(np.median([c % 0.1 for c in before]))
+    drift = [((c - phase0 + 0.05) % 0.1) - 0.05 for c in after]  # signed offset from the first calls' phase
+    assert abs(float(np.median(drift))) < 0.033, (node.calls, drift)

@@ -796,8 +796,10 @@ class ThreadedExecutor(Executor):
                 if not slot.busy and not slot.respawning:
                     if due is not None and due.due <= now:
                         due.due += due.period_s
-                        if due.due <= now:  # fell behind: skip the missed calls, keep the phase
-                            due.due = now + due.period_s
+                        if due.due <= now:  # fell behind: skip the missed calls, keep the phase (as rcl does)
+                            due.due += math.ceil((now - due.due) / due.period_s) * due.period_s
+                            if due.due <= now:
+                                due.due += due.period_s
                         slot.busy = True
                         return (due.callback,)
                     subs = node._subscriptions
@@ -825,6 +827,7 @@ class ThreadedExecutor(Executor):
             node.log.error("node '%s': exception in %s: %r", node.fqn, getattr(fn, "__name__", fn), exc,
                            exc_info=exc)
             self.monitor.record_error(node.fqn, slot.respawn)
+            slot.deferred.clear()  # Node.defer work of the failed instance: it is stopped (as the deterministic one)
             self._detach(node)
             _safe_stop(node)
             if slot.respawn:

@@ -89,6 +89,7 @@ class ArgSpec:
 
 
 _OUTPUTS = ("screen", "log", "both")
+_MAX_RESPAWN_DELAY_S = 3600.0  # longer is no respawn (and Event.wait overflows beyond ~9e9 s)
 _KEYS = {
     "arg": ({"name"}, {"default", "description"}),
     "let": ({"name", "value"}, set()),
@@ -252,11 +253,11 @@ class _Loader:
         delay_text = _text(body.get("respawn_delay", 0.0), scope, f"{key}.respawn_delay")
         try:
             delay = float(delay_text)
-            if not delay >= 0:
+            if not 0 <= delay <= _MAX_RESPAWN_DELAY_S:  # inf, 1e10 s: an OverflowError in the node's thread
                 raise ValueError
         except ValueError:
             raise LaunchError(f"bad respawn_delay '{delay_text}'", file=f, key=f"{key}.respawn_delay",
-                              expected="seconds >= 0") from None
+                              expected=f"seconds in [0, {_MAX_RESPAWN_DELAY_S:g}]") from None
         output = _text(body.get("output", "screen"), scope, f"{key}.output")
         if output not in _OUTPUTS:
             raise LaunchError(f"bad output '{output}'", file=f, key=f"{key}.output", expected=" | ".join(_OUTPUTS))
@@ -311,8 +312,12 @@ def declared_args(path: str | Path) -> list[ArgSpec]:
                 default = body.get("default")
                 out.append(ArgSpec(str(body["name"]), None if default is None else str(default),
                                    str(body.get("description", ""))))
-            elif isinstance(item, dict) and list(item) == ["group"] and isinstance(item["group"], list):
-                walk(item["group"], f"{where}[{i}].group")
+            elif isinstance(item, dict) and list(item) == ["group"]:
+                body = item["group"]
+                if isinstance(body, dict) and isinstance(body.get("children"), list):  # {children: [...], scoped: ...}
+                    walk(body["children"], f"{where}[{i}].group.children")
+                elif isinstance(body, list):
+                    walk(body, f"{where}[{i}].group")
 
     walk(_read(path.resolve()), "launch")
     return out

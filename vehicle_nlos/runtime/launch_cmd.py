@@ -68,7 +68,14 @@ def run(args: argparse.Namespace) -> int:
             if not executor.stopping:
                 raise KeyboardInterrupt
 
+        def early_sigterm(signum: int, frame: object) -> None:
+            # SIGTERM while the nodes start (a device being opened) killed the process outright, skipping
+            # the on_stop of the nodes already started; as SystemExit the start unwinds and stops them
+            if not executor.stopping:
+                raise SystemExit(128 + signum)
+
         signal.signal(signal.SIGINT, late_ctrl_c)
+        signal.signal(signal.SIGTERM, early_sigterm)
     executor.run()
     if main_thread:
         signal.signal(signal.SIGINT, signal.SIG_IGN)  # to the exit: the interpreter's own would be SIG_DFL there

@@ -120,9 +120,8 @@ class Param:
         return value
 
     def _item_type(self, value: Sequence[Any]) -> type:
-        if self.default:
-            kind = self.default[0].__class__
-            return float if kind is int and any(isinstance(v, float) for v in value) else kind
+        if self.default:  # the declared items' type: a float anywhere in the default makes a float list
+            return float if any(isinstance(v, float) for v in self.default) else self.default[0].__class__
         if any(isinstance(v, str) for v in value):
             return str
         if any(isinstance(v, float) for v in value):
@@ -182,7 +181,9 @@ def resolve_params(node: str, declared: Mapping[str, Param], given: Mapping[str,
 def load_param_file(path: str | Path) -> dict[str, dict[str, Any]]:
     """A ROS 2 parameter file: node key (``/**``, ``name``, ``/ns/name``) -> flat parameters."""
     path = Path(path)
-    data = read_yaml(path, ParameterError, "parameter file")
+    # a node key given twice: rcl merges the two blocks, a plain YAML load kept only the last one (silently);
+    # refused, naming the line, as a parameter given twice in one block is
+    data = read_yaml(path, ParameterError, "parameter file", unique_keys=True)
     if not isinstance(data, dict):
         raise ParameterError("a parameter file is a mapping of node names", file=path,
                              expected="'<node>: {ros__parameters: {...}}'")
@@ -266,10 +267,10 @@ def _flatten(params: Mapping[Any, Any], file: str | Path, node_key: str, prefix:
     return out
 
 
-def read_yaml(path: Path, error: type[ConfigError], what: str) -> Any:
+def read_yaml(path: Path, error: type[ConfigError], what: str, *, unique_keys: bool = False) -> Any:
     """`yamlio.safe_load` of a file; any failure is one ``error`` naming the file (what = 'launch file' ...)."""
     try:
-        return yamlio.safe_load(path.read_text())
+        return yamlio.safe_load(path.read_text(), unique_keys=unique_keys)
     except FileNotFoundError:
         raise error(f"{what} not found", file=path) from None
     except OSError as exc:
