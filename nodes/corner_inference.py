@@ -32,6 +32,8 @@ class CornerInference(Node):
         "bin_prior_frames": Param(_D.bin_prior_frames, "shrinkage of a bin's noise toward the typical bin's "
                                   "(frames)", min=0.0, max=1e6),
         "min_pixels": Param(_D.min_pixels, "fewer usable pixels: invalid profile", min=1),
+        "min_psi_coverage": Param(_D.min_psi_coverage, "a smaller share of the psi bins with pixels: invalid "
+                                  "profile (those bins' bearings are not seen)", min=0.0, max=1.0),
         "calibration_time_constant_s": Param(_D.calibration_time_constant_s, "averaging time of each bearing "
                                              "bin's null scale (s)", min=0.1, max=3600.0),
         "calibrate": Param(_D.calibrate, "scale std by each bearing bin's null scale measured on the data"),

@@ -326,3 +326,33 @@ def test_the_image_pixels_are_reported_in_the_warm_cells_share_not_the_weights()
     for k in range(plain.warmup_frames + 2):
         r = plain.update(values, np.ones(values.shape, bool), weights, k / 30)
     assert r.n_pixels == 600
+
+
+def test_clipped_cells_are_not_observed_and_their_pixels_not_counted():
+    """Glare clips part of the floor at 255 (or shadow at 0): such a cell's residual was exactly 0 once
+    learnt, a floor where nothing moves. It is left out: no residual, no background, not in n_pixels; a
+    floor clipped over most of its pixels is a valid residual with little in it (REGION_SMALL downstream),
+    not a warm-up that never ends."""
+    rng = np.random.default_rng(5)
+    base = floor(rng)
+    counts = np.full(SHAPE, 2, np.int32)
+    bg = GroundBackground()
+    for k in range(bg.warmup_frames + 5):
+        r = bg.update(frame(rng, base, counts), counts > 0, counts, k / FPS, n_pixels=20000)
+    assert r.valid and r.mask.all() and r.n_pixels == 20000
+    glare = np.zeros(SHAPE, bool)
+    glare[:, 120:] = True  # a third of the psi bins
+    for k in range(40):  # long enough for a clipped cell's background to have learnt 255
+        y = frame(rng, base, counts)
+        y[glare] = 255.0
+        y[:5, :10] = 0.0  # and a black corner
+        r = bg.update(y, counts > 0, counts, (bg.warmup_frames + 5 + k) / FPS, n_pixels=20000)
+    seen = ~glare
+    seen[:5, :10] = False
+    assert r.valid and np.array_equal(r.mask, seen) and not r.counts[~seen].any()
+    assert r.n_pixels == round(20000 * seen.mean())
+    assert np.std(r.values[seen] * np.sqrt(2)) == pytest.approx(1.5, rel=0.1)  # the rest: noise as before
+    y = np.full(SHAPE, 255.0, np.float32)
+    y[0, 0] = 100.0  # one cell left unclipped
+    r = bg.update(y, counts > 0, counts, 2.0, n_pixels=20000)
+    assert r.valid and r.n_pixels <= 2 and r.mask.sum() <= 1

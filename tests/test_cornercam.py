@@ -238,6 +238,22 @@ def test_a_region_without_pixel_noise_is_blind_not_clear():
     assert inf.update(*synthetic_residual(rng, full, TARGETS["broad"]), full).valid
 
 
+def test_bearings_with_no_floor_seen_beyond_them_make_the_profile_invalid():
+    """Pixels in fewer than ``min_psi_coverage`` (half) of the psi bins (the rest out of view or clipped): the
+    bearings of the empty bins are not seen, and their x was the prior's 0, a CLEAR there."""
+    rng = np.random.default_rng(10)
+    inf = cc.CornerInference(n_bearings=N)
+    full = observation_counts(rng)
+    for _ in range(inf.warmup_frames + 1):
+        p = inf.update(*synthetic_residual(rng, full, TARGETS["broad"]), full)
+    assert p.valid
+    for share, valid in ((0.4, False), (0.6, True)):
+        part = full.copy()
+        part[:, int(share * N_PSI):] = 0
+        p = inf.update(*synthetic_residual(rng, part, TARGETS["broad"]), part)
+        assert p.valid == valid and (valid or f"of {N_PSI} psi bins" in p.reason), (share, p.reason)
+
+
 def test_without_a_prior_on_the_bin_noise_unseen_bins_take_the_typical_bins():
     """``bin_prior_frames`` 0 (allowed): a psi group never seen had 0 / 0 for its noise, the profile was
     NaN and marked valid, and every later one NaN (the gain is kept while the counts stay)."""

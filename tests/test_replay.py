@@ -242,10 +242,10 @@ def test_damaged_frames_are_survived_reported_and_unavailable(tmp_path: Path) ->
     assert all(v == "UNAVAILABLE" for t, v in levels.items() if 70 / 30 <= t <= 72 / 30)
 
 
-def test_glare_that_clips_the_floor_is_unavailable_never_clear(tmp_path: Path) -> None:
-    """From 2.5 s the floor of the observation region is at 255 (sun glare; the rest of the image, tracked,
-    unchanged): the background learnt the clipped floor and the residual was exactly 0, whose profile said
-    CLEAR from ~3.8 s on. Blind: UNAVAILABLE with REGION_SMALL (`cornercam`: no pixel noise)."""
+def _glare_drive(tmp_path: Path, psi_from_deg: float) -> Path:
+    """The committed drive's first 5 s as an image folder, the floor of the observation region at 255 from
+    2.5 s wherever its angle psi from the wall is above ``psi_from_deg`` (sun glare; the rest of the image,
+    tracked, unchanged)."""
     from vehicle_nlos import drive as drive_format
 
     H = drive_format.load(DRIVE).image_to_ground
@@ -261,13 +261,24 @@ def test_glare_that_clips_the_floor_is_unavailable_never_clear(tmp_path: Path) -
             p = H @ np.stack([u.ravel(), v.ravel(), np.ones(u.size)])
             X, Y = p[0] / p[2], p[1] / p[2]
             front = p[2] * np.sign((H @ [g.shape[1] / 2, g.shape[0] - 1, 1])[2]) > 0  # geometry: the sign of w
-            floor = ((X > -0.05) & (Y < 0.05) & (np.hypot(X, Y) < 3.05) & front).reshape(g.shape)
+            psi = np.degrees(np.arctan2(X, -Y))
+            floor = ((X > -0.05) & (Y < 0.05) & (np.hypot(X, Y) < 3.05) & front & (psi > psi_from_deg))
+            floor = floor.reshape(g.shape)
         if k >= 75:
             g[floor] = 255
         cv2.imwrite(str(folder / f"{k:05d}.png"), g)
     doc = yaml.safe_load(DRIVE.read_text())
     (tmp_path / "drive.yaml").write_text(yaml.safe_dump({**doc, "video": "frames"}))
-    result = replay(tmp_path / "drive.yaml", keep_messages=True)
+    return tmp_path / "drive.yaml"
+
+
+@pytest.mark.parametrize("psi_from_deg", [-10.0, 40.0])
+def test_glare_that_clips_the_floor_is_unavailable_never_clear(tmp_path: Path, psi_from_deg: float) -> None:
+    """From 2.5 s the floor is at 255 (sun glare) over the whole region, or beyond psi 40 deg (the
+    bearings above ~40 deg unseen): the background learnt the clipped floor and its residual was exactly 0,
+    a profile that said CLEAR from ~3.8 s on. Now clipped cells are not observed (`background`): too few
+    pixels, or too few psi bins (`cornercam`), and the system says it is blind: UNAVAILABLE, REGION_SMALL."""
+    result = replay(_glare_drive(tmp_path, psi_from_deg), keep_messages=True)
     assert any(d.level == msgs.AlertLevel.CLEAR for d in result.detections if d.stamp < 2.5)  # it saw before
     blind = [d for d in result.detections if d.stamp >= 2.5]
     assert blind and all(d.level == msgs.AlertLevel.UNAVAILABLE for d in blind)

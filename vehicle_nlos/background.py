@@ -71,6 +71,19 @@ parked standing-person drive raise one APPROACHING (a weak noise track whose
 bearing jumps) that the plain residual does not. Switch it on where the
 downstream statistic is the per-frame step (the module's test and bench show
 what it buys).
+
+Clipped cells. A cell whose value is within half a grey level of 0 or 255
+(``CLIPPED``: the floor there saturated by glare, or black) holds no light
+that can change: it is not observed (no background, no residual, not in the
+gain), and its pixels no longer count in ``n_pixels``, so a floor clipped
+over most of the region is too small to see with (REGION_SMALL downstream)
+and one clipped over part of the bearings is seen as that part missing
+(`cornercam`'s ``min_psi_coverage``), not as a floor where nothing moves: a
+clipped cell's residual was exactly 0 once the background had learnt it. A
+frame clipped over at least ``min_warm_fraction`` of its pixels is a valid
+residual with (nearly) nothing in it, not a warm-up: its few other cells
+would otherwise warm up for ever.
+None of the committed drives has a clipped cell.
 """
 
 from __future__ import annotations
@@ -83,6 +96,8 @@ import numpy as np
 
 from vehicle_nlos.errors import ParameterError
 from vehicle_nlos.geometry import psi_bin_centres
+
+CLIPPED = (0.5, 254.5)  # a cell value at or beyond these is clipped (black, saturated): not observed
 
 
 def _weighted_gram(A: np.ndarray, w: np.ndarray, chunk: int = 4096) -> np.ndarray:
@@ -256,7 +271,9 @@ class GroundBackground:
                n_pixels: int | None = None, frame: int = 0) -> BackgroundResult:
         y = np.asarray(values, dtype=np.float32)
         n = mask.astype(np.int32) if counts is None else np.multiply(counts, mask, dtype=np.int32)
-        obs = n > 0
+        w_seen = int(n.sum())  # clipped cells included: the pixels the patch had
+        obs = (n > 0) & (y > CLIPPED[0]) & (y < CLIPPED[1])  # clipped cells carry nothing (module doc)
+        n *= obs
         dt = 1 / 30 if self._stamp is None else max(stamp - self._stamp, 0.0)
         self._stamp = stamp
         if self._bg is None or self._bg.shape != y.shape or frame != self._frame:  # first frame, new grid or frame
@@ -289,8 +306,10 @@ class GroundBackground:
         k += obs
         np.minimum(k, 1e6, out=k)
         w_warm, w_obs = int(counts_out.sum()), int(n.sum())
-        ok = w_obs > 0 and w_warm >= self.min_warm_fraction * w_obs
-        n_warm = w_warm if n_pixels is None or w_obs == 0 else round(n_pixels * w_warm / w_obs)
+        # most of what was seen is clipped: valid, with (nearly) nothing in it to use, not a warm-up
+        clipped = w_seen > 0 and w_seen - w_obs >= self.min_warm_fraction * w_seen
+        ok = clipped or (w_obs > 0 and w_warm >= self.min_warm_fraction * w_obs)
+        n_warm = w_warm if n_pixels is None or w_seen == 0 else round(n_pixels * w_warm / w_seen)
         return BackgroundResult(values=resid, mask=warm, counts=counts_out, n_pixels=n_warm, gain=gain,
                                 valid=ok, reset=False, reason="" if ok else "warming up", motion_rms=motion_rms)
 

@@ -80,6 +80,14 @@ more than half of the cells carry no live pixel noise, so the floor is clipped
 background learns such a floor and its residual is exactly 0, a profile of
 zeros that read CLEAR through a pedestrian's emergence (tests/test_replay.py).
 No camera's pixels are that quiet; every committed drive decides as before.
+And a profile is invalid when fewer than ``min_psi_coverage`` (half) of the
+psi bins have pixels: a floor point at psi sees the bearings below psi, and
+x(b) is the change of the floor's light across psi = b, so the bearings of
+psi bins without pixels (the floor there out of view, or clipped: the
+background leaves clipped cells out) are not seen at all, and a person there
+would be missed while the rest said CLEAR. On the committed drives fewer than
+half the psi bins have pixels only while too few pixels are left anyway (a
+moving car next to the corner, the region leaving the view).
 
 Two standard deviations. ``std = kappa sqrt(diag(Sigma F Sigma))`` is the
 spread the noise gives the MAP estimate itself; ``posterior_std = kappa
@@ -268,6 +276,7 @@ class CornerInference:
     noise_time_constant_s: float = 5.0
     gain_tolerance: float = 0.01
     min_pixels: int = 2000
+    min_psi_coverage: float = 0.5  # fewer psi bins with pixels (a share of all): invalid (module doc)
     noise_cells: int = 8192  # cells sampled per frame for the noise median (rotating subset)
     bin_time_constant_s: float = 10.0  # averaging time of the per-psi-bin noise variance
     bin_prior_frames: float = 30.0  # a bin's variance is shrunk toward the typical bin's with this weight
@@ -431,8 +440,9 @@ class CornerInference:
         if n_pixels < self.min_pixels or self.lam is None or self._pooled is None:
             reason = f"only {n_pixels} pixels" if n_pixels < self.min_pixels else "noise not estimated yet"
             return self.invalid(n_pixels, reason)
-        if np.count_nonzero(c) < 2:
-            return self.invalid(n_pixels, "pixels in fewer than 2 psi bins")
+        covered = np.count_nonzero(c)
+        if covered < max(2, math.ceil(self.min_psi_coverage * c.size)):
+            return self.invalid(n_pixels, f"pixels in only {covered} of {c.size} psi bins")
         K, std, post = self._gain(c)
         theta = K @ s
         x, std, post = theta[1:], std[1:], post[1:]

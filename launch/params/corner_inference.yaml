@@ -16,4 +16,5 @@ corner_inference:
                               # (cornercam.py: 30 frames delayed the detector by 1 s, for fewer in-time alerts)
     gain_tolerance: 0.01      # recompute the gain when the bin weights move by 1% (L1)
     min_pixels: 2000          # fewer usable pixels: invalid profile (the detector says UNAVAILABLE)
+    min_psi_coverage: 0.5     # fewer psi bins with pixels (share): invalid profile, their bearings unseen
     calibrate: true           # scale std by each bin's null scale measured on the data
