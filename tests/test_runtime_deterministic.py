@@ -316,3 +316,64 @@ def test_a_cancelled_timer_or_subscription_calls_back_no_more(executor):
         ex.run()
     assert (node.ticks, node.images) == (2, 3)
     assert node.sub not in node._subscriptions
+
+
+class _Acquirer(Node):
+    """Acquires a resource in on_start, then raises if told to; records what it released (class-wide)."""
+
+    PARAMS = {}
+    fail: set[str] = set()
+    log_: list[str] = []
+
+    def on_start(self) -> None:
+        _Acquirer.log_.append(f"{self.name} acquired")
+        if self.name in _Acquirer.fail:
+            raise RuntimeError("on_start failed after acquiring")
+
+    def on_stop(self) -> None:
+        _Acquirer.log_.append(f"{self.name} released")
+
+
+@pytest.mark.parametrize("executor", [DeterministicExecutor, ThreadedExecutor])
+def test_a_node_whose_on_start_raises_is_stopped_with_those_started_before_it(executor):
+    """`Node.on_stop` is "called once, also after a failure": the node that raised in on_start was left
+    holding what it had acquired (a camera left open makes every later start find it busy)."""
+    _Acquirer.fail, _Acquirer.log_ = {"second"}, []
+    ex = executor()
+    for name in ("first", "second", "third"):
+        ex.add_node(_Acquirer(name))
+    with pytest.raises(RuntimeError, match="after acquiring"):
+        ex.start()
+    assert _Acquirer.log_ == ["first acquired", "second acquired", "second released", "first released"]
+
+
+class _FlakyRespawn(Node):
+    """Raises in its first frame; its second incarnation fails in on_start, its third starts."""
+
+    incarnations: list[str] = []
+    starts = 0
+
+    def on_start(self) -> None:
+        k = _FlakyRespawn.starts
+        _FlakyRespawn.starts += 1
+        _FlakyRespawn.incarnations.append(f"{k} acquired")
+        if k == 1:
+            raise RuntimeError("respawn failed in on_start")
+        self.k = k
+        self.create_subscription("camera/image_raw", self.on_image)
+
+    def on_image(self, msg) -> None:
+        if self.k == 0:
+            raise RuntimeError("crash")
+
+    def on_stop(self) -> None:
+        _FlakyRespawn.incarnations.append("released")
+
+
+def test_a_respawn_that_fails_in_on_start_is_stopped_before_the_next_try():
+    _FlakyRespawn.incarnations, _FlakyRespawn.starts = [], 0
+    ex = ThreadedExecutor()
+    ex.add_node(FakeCamera("camera", params={"frames": 200, "fps": 100.0, "realtime": True}))
+    ex.add_node(_FlakyRespawn("flaky"), respawn=True, respawn_delay=0.01)
+    ex.run(until_sources_done=True, handle_signals=False, duration_s=30)
+    assert _FlakyRespawn.incarnations[:5] == ["0 acquired", "released", "1 acquired", "released", "2 acquired"]

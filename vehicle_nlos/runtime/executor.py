@@ -294,13 +294,14 @@ class Executor:
         return new
 
     def _start_all(self) -> list[_Slot]:
-        """``on_start`` every node in order; if one raises, stop those already started and re-raise."""
+        """``on_start`` every node in order; if one raises, stop it (what it acquired before raising is
+        released: `Node.on_stop`'s "also after a failure") and those already started, and re-raise."""
         started: list[_Slot] = []
         for slot in list(self._slots.values()):
             try:
                 self._begin(slot)
             except BaseException:
-                for done in reversed(started):
+                for done in [slot, *reversed(started)]:
                     self._detach(done.node)
                     _safe_stop(done.node)
                 raise
@@ -517,7 +518,13 @@ class DeterministicExecutor(Executor):
                            getattr(fn, "__name__", fn), exc, exc_info=exc)
             self._detach(node)
             _safe_stop(node)
-            self._rebuild(slot).on_start()
+            new = self._rebuild(slot)
+            try:
+                new.on_start()
+            except BaseException:
+                self._detach(new)
+                _safe_stop(new)
+                raise
             return True
         finally:
             if not slot.internal:
@@ -862,6 +869,7 @@ class ThreadedExecutor(Executor):
             except Exception as exc:
                 new.log.error("respawn of '%s' failed in on_start: %r", new.fqn, exc, exc_info=exc)
                 self._detach(new)
+                _safe_stop(new)
                 delay = max(delay, 0.5)
                 continue
             with slot.cond:
