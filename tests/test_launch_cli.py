@@ -91,7 +91,8 @@ def test_a_second_ctrl_c_while_stopping_does_not_abort_the_shutdown():
 
 def test_sigterm_while_the_nodes_start_stops_those_started(tmp_path):
     """SIGTERM while a node is still in on_start (a camera being opened): the process was killed outright,
-    skipping on_stop of the nodes already started; now they are stopped and the exit status is 143."""
+    skipping on_stop of the nodes already started; now they are stopped (the one interrupted too: what it
+    had acquired is released) and the exit status is 143."""
     marks = tmp_path / "marks"
     launch = tmp_path / "slow.launch.yaml"
     mark = f"{{name: marks, value: '{marks}'}}"
@@ -111,7 +112,8 @@ def test_sigterm_while_the_nodes_start_stops_those_started(tmp_path):
     finally:
         proc.kill()
     assert rc == 128 + signal.SIGTERM, proc.stderr.read()
-    assert marks.read_text().splitlines() == ["/first starting", "/first started", "/slow starting", "/first stopped"]
+    assert marks.read_text().splitlines() == ["/first starting", "/first started", "/slow starting", "/slow stopped",
+                                              "/first stopped"]
 
 
 def test_print_nodes_with_overrides():
