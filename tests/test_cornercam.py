@@ -217,17 +217,23 @@ def test_too_little_to_see_is_invalid_not_clear():
     assert "learnt" in fresh.update(*synthetic_residual(rng, full, TARGETS["broad"]), full).reason
 
 
+def warmed_up(rng) -> tuple[cc.CornerInference, np.ndarray]:
+    """An inference past its warm-up on a full region of synthetic frames, and that region's counts."""
+    inf = cc.CornerInference(n_bearings=N)
+    full = observation_counts(rng)
+    for _ in range(inf.warmup_frames + 1):
+        p = inf.update(*synthetic_residual(rng, full, TARGETS["broad"]), full)
+    assert p.valid
+    return inf, full
+
+
 def test_a_region_without_pixel_noise_is_blind_not_clear():
     """A floor clipped at 255 by glare (or at 0, or frozen) while the rest of the image is tracked: the
     background learns the clipped values, the residual is exactly 0, and a profile of zeros was valid (a
     replay said CLEAR through a pedestrian's emergence). A frame whose own per-pixel noise is far below an
     8-bit pixel's rounding noise is invalid, saying why; live noise makes it valid again at once."""
     rng = np.random.default_rng(8)
-    inf = cc.CornerInference(n_bearings=N)
-    full = observation_counts(rng)
-    for _ in range(inf.warmup_frames + 1):
-        p = inf.update(*synthetic_residual(rng, full, TARGETS["broad"]), full)
-    assert p.valid
+    inf, full = warmed_up(rng)
     clipped = np.zeros((N_RHO, N_PSI), np.float32)
     p = inf.update(clipped, full > 0, full)
     assert not p.valid and np.all(np.isnan(p.x)) and "no pixel noise" in p.reason, p.reason
@@ -242,11 +248,7 @@ def test_bearings_with_no_floor_seen_beyond_them_make_the_profile_invalid():
     """Pixels in fewer than ``min_psi_coverage`` (half) of the psi bins (the rest out of view or clipped): the
     bearings of the empty bins are not seen, and their x was the prior's 0, a CLEAR there."""
     rng = np.random.default_rng(10)
-    inf = cc.CornerInference(n_bearings=N)
-    full = observation_counts(rng)
-    for _ in range(inf.warmup_frames + 1):
-        p = inf.update(*synthetic_residual(rng, full, TARGETS["broad"]), full)
-    assert p.valid
+    inf, full = warmed_up(rng)
     for share, valid in ((0.4, False), (0.6, True)):
         part = full.copy()
         part[:, int(share * N_PSI):] = 0
