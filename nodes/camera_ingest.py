@@ -29,6 +29,7 @@ from vehicle_nlos.runtime import Param, SourceNode
 NO_IMAGE = np.zeros((0, 0), np.uint8)  # the image of an invalid frame: nothing to look at
 POLL_S = 0.1  # longest a poll waits for a live frame (the threaded executor's budget)
 PACE_MAX_S = 1.0  # a file played live waits at most this long for its next frame
+SPAN_EPS_S = 1e-6  # stamps within this of a span's edge are on it (float sums)
 DARK_MAX = 16  # a first frame brightest below this is "nearly black", said once (12 bits in 16 keep 0..15)
 
 
@@ -115,7 +116,9 @@ class CameraIngest(SourceNode):
             self._lost(str(exc))
             return True
         if not self.live:
-            start, duration = self.param("start_s"), self.param("duration_s")
+            # [start, start + duration) with a microsecond's slack: 0.1 + 0.2 is 0.30000000000000004, and
+            # frame 9 at 30 fps (0.3) was one frame past a span of 0.2 s from 0.1
+            start, duration = self.param("start_s") - SPAN_EPS_S, self.param("duration_s")
             while frame is not None and frame.stamp < start:
                 frame = self.source.read()
             if frame is None or (duration > 0 and frame.stamp >= start + duration):

@@ -176,7 +176,9 @@ def test_corrupt_frame_mid_file_is_reported_and_skipped(tmp_path, frames, codec,
     bad = [f for f in out if not f.valid]
     assert bad, "the damaged frame must be flagged, not passed on"
     assert all(f.image is None and f.error for f in bad)
-    assert bad[0].seq == damaged  # at its place in display order (H.264 reorders B-frames)
+    # at its place in display order (H.264 reorders B-frames); B-frames shown before it are decoded after it,
+    # from it, and are invalid too
+    assert [f.seq for f in bad if f.error.startswith("decode error")][0] == damaged and bad[0].seq <= damaged
     if DAMAGE[codec] is not None:
         assert [f.seq for f in bad] == list(DAMAGE[codec])
     else:
@@ -839,3 +841,114 @@ def test_a_tiff_is_decoded_once_its_header_telling_floats_from_integers(tmp_path
     out = read_all(source_class("images")(folder))
     assert len(out) == 3 and all(f.valid and f.image[0, 0] == 40000 >> 8 for f in out)
     assert calls == [cv2.IMREAD_GRAYSCALE] * 3  # one decode a frame, no read as stored first
+
+
+def _moving_frames(n: int, h: int = 96, w: int = 160) -> list[np.ndarray]:
+    """Smooth moving content with a per-frame marker: compresses into P and B frames."""
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+    out = []
+    for k in range(n):
+        f = np.clip(120 + 60 * np.sin((xx + 3 * k) / 9.0) * np.cos((yy - k) / 7.0), 16, 235).astype(np.uint8)
+        f[:8, :8] = 20 + (k * 7) % 200
+        out.append(f)
+    return out
+
+
+def _h264(path: Path, frames: list[np.ndarray], *, gop: int = 12, bframes: bool = True, audio_s: float = 0.0) -> Path:
+    """H.264 (crf 18, B-frames unless told) at 30 fps, frame k at pts k (time base 1/30); with ``audio_s``,
+    an AAC track of that length as well."""
+    with av.open(str(path), "w") as c:
+        s = c.add_stream("libx264", rate=30)
+        s.width, s.height, s.pix_fmt = frames[0].shape[1], frames[0].shape[0], "yuv420p"
+        s.codec_context.gop_size = gop
+        s.options = {"crf": "18", **({} if bframes else {"x264-params": "bframes=0"})}
+        a = c.add_stream("aac", rate=48000) if audio_s else None
+        for k, f in enumerate(frames):
+            vf = av.VideoFrame.from_ndarray(f, format="gray").reformat(format="yuv420p")
+            vf.pts, vf.time_base = k, Fraction(1, 30)
+            for p in s.encode(vf):
+                c.mux(p)
+        for p in s.encode():
+            c.mux(p)
+        if a is not None:
+            n = int(audio_s * 48000)
+            for pos in range(0, n, 1024):
+                af = av.AudioFrame.from_ndarray(np.zeros((1, min(1024, n - pos)), np.float32), format="fltp",
+                                                layout="mono")
+                af.sample_rate, af.pts, af.time_base = 48000, pos, Fraction(1, 48000)
+                for p in a.encode(af):
+                    c.mux(p)
+            for p in a.encode():
+                c.mux(p)
+    return path
+
+
+def _decoded(path: Path) -> list:
+    with source_for_path(path, fps=30.0) as src:
+        return list(iter(src.read, None))
+
+
+def test_a_damaged_packet_of_a_b_frame_stream_never_gives_a_wrong_frame(tmp_path):
+    """One damaged packet of an ordinary H.264 (B-frames, GOP 12): frames came out valid but wrong. The error
+    and the frame the decoder output for it were matched by float times computed two ways (11776 * 1/15360 is
+    not 11776/15360), so every later frame was numbered one late; and B-frames shown before a damaged P-frame,
+    decoded after it and from it, were valid. Now, where the decoder reports the damage, every valid frame is
+    the clean decode's frame of its number (a B-frame's damage it does not see at all cannot be told)."""
+    import shutil
+
+    clean = _h264(tmp_path / "clean.mp4", _moving_frames(48))
+    good = {f.seq: f.image for f in _decoded(clean)}
+    assert sorted(good) == list(range(48))
+    reported = 0
+    for packet in range(1, 26):  # each of the first two GOPs' packets in turn (decode order)
+        damaged = tmp_path / f"damaged{packet}.mp4"
+        shutil.copy(clean, damaged)
+        damage_packet(damaged, packet, seed=packet)
+        out = _decoded(damaged)
+        assert [f.seq for f in out] == sorted(f.seq for f in out) and all(0 <= f.seq < 48 for f in out), packet
+        if all(f.valid for f in out):  # damage the decoder did not see (it happens: no checksum in H.264)
+            continue
+        reported += 1
+        wrong = [f.seq for f in out if f.valid and not np.array_equal(f.image, good[f.seq])]
+        assert not wrong, (packet, wrong)
+    assert reported >= 20
+
+
+def test_a_recording_cut_mid_gop_numbers_its_frames_from_the_streams_start(tmp_path):
+    """A recording that begins mid-GOP (its first packet is source frame 5, a P-frame; stamps kept): the first
+    frame that decodes, the key frame 12, was published as frame 0 at 0 s, and every frame 7 early. The file's
+    frame 0 is its first packet: frames 0-6 undecodable, a gap (dropped), the key frame 7."""
+    src = _h264(tmp_path / "src.mkv", _moving_frames(48), bframes=False)
+    good = {f.seq: f.image for f in _decoded(src)}
+    cut = tmp_path / "cut.mkv"
+    with av.open(str(src)) as i, av.open(str(cut), "w") as o:
+        stream = o.add_stream_from_template(i.streams.video[0])
+        for n, pk in enumerate(i.demux(i.streams.video[0])):
+            if pk.size and n >= 5:
+                pk.stream = stream
+                o.mux(pk)
+    first = next(f for f in _decoded(cut) if f.valid)
+    assert (first.seq, first.dropped) == (7, 7) and first.stamp == pytest.approx(7 / 30)
+    assert np.array_equal(first.image, good[12])
+
+
+def test_an_audio_track_longer_than_the_video_is_not_a_truncated_video(tmp_path):
+    """The container's length is its longest stream's: a whole 1 s video beside 3 s of audio was taken as cut
+    short, and the replay went on blind (NO_FRAMES) for 2 s more."""
+    out = _decoded(_h264(tmp_path / "av.mp4", _moving_frames(30), audio_s=3.0))
+    assert [f.seq for f in out] == list(range(30)) and all(f.valid for f in out)
+
+
+def test_hidden_files_are_not_frames_and_a_broken_entry_keeps_its_slot(tmp_path):
+    """A folder copied from a Mac has ``._NNNN.png`` beside each frame; each was read as a frame (unreadable,
+    one frame time), and a dangling symlink was left out: either way every later frame came at the wrong
+    time. Hidden files are not frames; a broken entry is an invalid frame in its place."""
+    g = cv2.cvtColor(pattern_frames(4, H, W)[0], cv2.COLOR_BGR2GRAY)
+    for k in (0, 1, 3):
+        cv2.imwrite(str(tmp_path / f"{k:04d}.png"), (g // (k + 1)).astype(np.uint8))
+        (tmp_path / f"._{k:04d}.png").write_bytes(b"\0\5\26\7 AppleDouble")
+    (tmp_path / "0002.tif").symlink_to(tmp_path / "gone.tif")
+    with source_for_path(tmp_path, fps=10.0) as src:
+        out = list(iter(src.read, None))
+    assert [(f.seq, f.valid) for f in out] == [(0, True), (1, True), (2, False), (3, True)]
+    assert np.array_equal(out[3].image, g // 4) and out[3].stamp == pytest.approx(0.3)

@@ -80,6 +80,13 @@ def test_start_and_duration_select_a_span_of_the_drive(tmp_path):
     assert seen[0].stamp == 1.0 and all(m.valid for m in seen)
 
 
+def test_a_span_ends_where_it_says_despite_float_sums(tmp_path):
+    """0.1 + 0.2 is 0.30000000000000004: a span of 0.2 s from 0.1 s took frame 9 (0.3 s) too."""
+    write_video(tmp_path / "v.mp4", pattern_frames(30), 30.0, "h264")
+    seen = run_node({"path": str(tmp_path / "v.mp4"), "fps": 30.0, "start_s": 0.1, "duration_s": 0.2})
+    assert [m.seq for m in seen] == list(range(3, 9))
+
+
 def test_bag_by_path_and_topic_in_bgr8(tmp_path):
     frames = pattern_frames(12)
     bag = write_bag(tmp_path / "cam", frames, 30.0, topic="/front/image", storage="mcap", compressed=True)

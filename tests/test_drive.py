@@ -83,6 +83,13 @@ def test_homography_is_taken_at_any_scale_and_camera_in_common_spellings(tmp_pat
     (lambda d: d.update(video=7), "video"),
     (lambda d: d.update(video=""), "video"),
     (lambda d: d.update(camera="webcam"), "camera"),
+    # numbers no float holds, a path no file system takes: tracebacks, not the key
+    (lambda d: d.update(fps=10 ** 400), "fps"),
+    (lambda d: d.update(camera={"width": 10 ** 400}), "camera.width"),
+    (lambda d: d.update(corner={"image_to_ground": [[10 ** 400, 0, 0], [0, 1, 0], [0, 0, 1]]}),
+     "corner.image_to_ground"),
+    (lambda d: d.update(video="a\0b.mp4"), "video"),
+    (lambda d: d.update(video="x" * 5000 + ".mp4"), "video"),
 ])
 def test_malformed_drive_names_file_and_key(tmp_path: Path, mutate, key: str) -> None:
     doc = base()

@@ -85,7 +85,7 @@ def _numbers(value: Any) -> bool:
 def _matrix(value: Any, shape: tuple[int, int], file: Path, key: str) -> np.ndarray:
     try:
         m = np.asarray(value, dtype=np.float64) if _numbers(value) else None
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):  # 10**400 does not fit a float
         m = None
     if m is None or m.shape != shape or not np.all(np.isfinite(m)):
         raise DriveFormatError("malformed matrix", file=file, key=key,
@@ -116,15 +116,20 @@ def load(path: str | Path) -> Drive:
         raise DriveFormatError(f"unsupported format {doc['format']!r}", file=path, key="format", expected=str(FORMAT))
     if not isinstance(doc["video"], str) or not doc["video"]:
         raise DriveFormatError("malformed value", file=path, key="video", expected="a relative path string")
-    video = (path.parent / doc["video"]).resolve()
-    if not video.exists():
+    try:
+        video = (path.parent / doc["video"]).resolve()
+        exists = video.exists()
+    except (OSError, ValueError) as exc:  # a NUL in the name, a name too long for the file system
+        raise DriveFormatError(f"not a usable path: {exc}", file=path, key="video",
+                               expected="a path to the video file, image folder or bag") from None
+    if not exists:
         raise DriveFormatError(f"video not found: {video}", file=path, key="video")
     topic = doc.get("topic")
     fps = doc.get("fps")
     if fps is None and not is_bag(video):  # a bag's frames carry their own stamps
         raise DriveFormatError("missing required key", file=path, key="fps")
-    if fps is not None and (isinstance(fps, bool) or not isinstance(fps, (int, float)) or not math.isfinite(fps)
-                            or not MIN_FPS <= fps <= MAX_FPS):
+    if fps is not None and (isinstance(fps, bool) or not isinstance(fps, (int, float))
+                            or not MIN_FPS <= fps <= MAX_FPS):  # NaN fails the range; 10**400 too, as an int
         raise DriveFormatError(f"malformed value {fps!r}", file=path, key="fps",
                                expected=f"a frame rate of {MIN_FPS:g} to {MAX_FPS:g} frames/s")
     if is_bag(video):
@@ -144,7 +149,8 @@ def load(path: str | Path) -> Drive:
         for key in ("width", "height"):
             if key in raw_cam:
                 v = raw_cam[key]
-                if isinstance(v, bool) or not isinstance(v, (int, float)) or not float(v).is_integer() or v <= 0:
+                if (isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 < v <= 1_000_000
+                        or not float(v).is_integer()):
                     raise DriveFormatError("malformed value", file=path, key=f"camera.{key}",
                                            expected="a positive integer")
                 setattr(cam, key, int(v))

@@ -190,6 +190,17 @@ class NominalClock:
         self._t0: float | None = None
         self._last = -1
 
+    @property
+    def t0(self) -> float | None:
+        """Container time of frame 0 (None until it is known)."""
+        return self._t0
+
+    def origin(self, t0: float) -> None:
+        """Container time of frame 0 (the stream's start time), before any frame: frames that never
+        decode at the start are then a gap, not frame 0 taken by the first one that does."""
+        if self._t0 is None and self._last < 0 and math.isfinite(t0):
+            self._t0 = t0
+
     def next(self, t: float | None) -> tuple[int, float, int]:
         """(seq, stamp, dropped) of the next frame at container time ``t`` (None: unknown)."""
         if t is None or not self.use_times:

@@ -161,8 +161,12 @@ def tiff_sample_format(path: Path) -> int | None:
 
 
 def image_files(folder: Path) -> list[Path]:
-    """The frames of an image folder: its files with an image suffix (in any case), sorted by name."""
-    return sorted((p for p in Path(folder).iterdir() if p.suffix.lower() in IMAGE_SUFFIXES and p.is_file()),
+    """The frames of an image folder: its entries with an image suffix (in any case), sorted by name. Hidden
+    names are not frames (macOS's ``._0001.png`` beside each file a Mac copied, editors' ``.~lock``): each
+    took a slot, one frame time, in the timeline. An entry that is not a readable file (a dangling symlink)
+    keeps its slot and is an invalid frame there, so the frames after it stay at their times."""
+    return sorted((p for p in Path(folder).iterdir()
+                   if p.suffix.lower() in IMAGE_SUFFIXES and not p.name.startswith(".") and not p.is_dir()),
                   key=lambda p: p.name)
 
 

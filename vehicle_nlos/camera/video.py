@@ -69,6 +69,28 @@ def file_is_limited_range(path: str | Path) -> bool | None:
         return None
 
 
+def _video_end(container, stream) -> float | None:
+    """Container time (s) at which the video stream ends, as its container says; None if unknown.
+
+    The video stream's own length where the container keeps one (mp4, mov: a longer audio track must not make
+    a complete video look truncated), else Matroska's per-track DURATION tag (FFmpeg writes the track's end
+    time), else the container's length (the longest stream), from its start."""
+    if stream.duration and stream.start_time is not None:
+        return float((stream.start_time + stream.duration) * stream.time_base)
+    tag = (stream.metadata or {}).get("DURATION")
+    if tag:
+        try:
+            h, m, sec = tag.split(":")
+            return int(h) * 3600 + int(m) * 60 + float(sec)
+        except ValueError:
+            pass
+    if container.duration:
+        import av
+
+        return container.duration / av.time_base
+    return None
+
+
 class VideoSource(Source):
     """A video file (mp4, mkv, avi, ...) decoded frame by frame."""
 
@@ -159,38 +181,59 @@ class VideoSource(Source):
         through a small heap keyed by time and leave it in order, ``_REORDER``
         items late. An error and a frame at the same time are one invalid frame.
         After a damaged frame every frame up to the next key frame is invalid
-        too: it is predicted from the damage (many decoders cannot tell).
+        too: it is predicted from the damage (many decoders cannot tell). That
+        holds in decode order as well: a B-frame shown before a damaged P-frame
+        is decoded after it and predicted from it, so every frame of a packet
+        sent after a rejected one (up to the next key packet) is invalid too.
+        Frame numbers count from the stream's start time, not from the first
+        frame that decodes: a first frame the decoder rejects or drops (a cut
+        mid-GOP) is a gap there, not a shift of every later frame.
         """
         import av
 
-        tb = float(stream.time_base)
-        pending: list[tuple[float, int, int, object]] = []  # (time, 0=error/1=frame, tiebreak, item)
+        time_base = stream.time_base
+
+        def seconds(pts: int) -> float:  # exactly as PyAV's frame.time: an error and its frame compare equal
+            return float(pts * time_base)
+
+        # keyed by the integer pts (in the stream's time base), never by a float time: 11776 * (1/15360) and
+        # 11776/15360 differ in the last bit, and a frame the decoder output for a rejected packet came out
+        # as one more frame, every later frame one number (one frame time) late
+        pending: list[tuple[float, int, int, object]] = []  # (pts, 0=error/1=frame, tiebreak, item)
         counter = 0
         last_t = -math.inf  # of the last frame decoded
-        last_error_t: float | None = None
+        last_error_pts: int | None = None
         tainted = False  # a frame was damaged and no key frame has come since
+        decode_tainted = False  # a packet was rejected and no key packet has been sent since (decode order)
+        tainted_pts: set[int] = set()  # pts of packets sent while decode_tainted: predicted from the damage
+        if stream.start_time is not None:  # frame 0 is the stream's first time, decodable or not
+            clock.origin(seconds(stream.start_time))
 
-        def push(t: float | None, kind: int, item: object) -> None:
+        def push(pts: int | None, kind: int, item: object) -> None:
             nonlocal counter
             counter += 1
-            heapq.heappush(pending, (t if t is not None else float("inf"), kind, counter, item))
+            heapq.heappush(pending, (pts if pts is not None else math.inf, kind, counter, item))
 
         def release(keep: int) -> Iterator[Frame]:
-            nonlocal last_error_t, tainted
+            nonlocal last_error_pts, tainted
             while len(pending) > keep:
-                t, kind, _, item = heapq.heappop(pending)
-                t_or_none = None if t == float("inf") else t
-                if kind == 1 and t_or_none is not None and t_or_none == last_error_t:
+                pts, kind, _, item = heapq.heappop(pending)
+                pts = None if pts == math.inf else pts
+                if kind == 1 and pts is not None and pts == last_error_pts:
                     continue  # the decoder output something for a packet it rejected
-                seq, stamp, dropped = clock.next(t_or_none)
+                seq, stamp, dropped = clock.next(None if pts is None else seconds(pts))
                 if kind == 1 and item.key_frame:
                     tainted = False
                 if kind == 0:
-                    last_error_t, tainted = t_or_none, True
+                    last_error_pts, tainted = pts, True
                     yield Frame(None, stamp, seq, dropped, str(item))
                 elif item.is_corrupt:
                     tainted = True
                     yield Frame(None, stamp, seq, dropped, "decoder reported a corrupt frame")
+                elif pts is not None and pts in tainted_pts:
+                    tainted_pts.discard(pts)
+                    yield Frame(None, stamp, seq, dropped, "decoded after a damaged frame it may be predicted "
+                                "from (up to the next key frame)")
                 elif tainted:
                     yield Frame(None, stamp, seq, dropped, "predicted from a damaged frame (up to the next key frame)")
                 else:
@@ -198,14 +241,19 @@ class VideoSource(Source):
 
         try:
             for packet in container.demux(stream):
+                if packet.is_keyframe:
+                    decode_tainted = False
+                elif decode_tainted and packet.pts is not None:
+                    tainted_pts.add(packet.pts)
                 try:
                     for vf in packet.decode():
-                        push(vf.time, 1, vf)
-                        if vf.time is not None:
-                            last_t = max(last_t, vf.time)
+                        push(vf.pts, 1, vf)
+                        if vf.pts is not None:
+                            last_t = max(last_t, seconds(vf.pts))
                 except av.error.FFmpegError as exc:
+                    decode_tainted = packet.size > 0
                     if packet.pts is not None:
-                        push(packet.pts * tb, 0, f"decode error: {exc}")
+                        push(packet.pts, 0, f"decode error: {exc}")
                 yield from release(_REORDER)
         except av.error.FFmpegError as exc:  # the container itself is damaged: stop there
             yield from release(0)
@@ -213,10 +261,11 @@ class VideoSource(Source):
             yield Frame(None, stamp, seq, dropped, f"container error, end of readable stream: {exc}")
             return
         yield from release(0)
-        length = container.duration / av.time_base if container.duration else None
-        if length and last_t + 2.0 / clock.fps < length:  # a recording cut short: the frames simply end
-            yield self._missing_until(clock, length, f"the recording ends at {last_t:.2f} s, its container "
-                                      f"says it lasts {length:.2f} s (truncated)")
+        end = _video_end(container, stream)
+        if end is not None and clock.t0 is not None and last_t + 2.0 / clock.fps < end:
+            # a recording cut short: the frames simply end
+            yield self._missing_until(clock, end - clock.t0, f"the recording ends at {last_t - clock.t0:.2f} s, "
+                                      f"its container says it lasts {end - clock.t0:.2f} s (truncated)")
 
     @staticmethod
     def _missing_until(clock: NominalClock, length: float, reason: str) -> Frame:
