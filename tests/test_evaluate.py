@@ -167,3 +167,12 @@ def test_limits_hold_to_the_logs_microsecond_and_a_stuck_sender_is_not_a_heartbe
     assert [a.received for a in alerts] == [True] + [False] * 29 and all(a.crc_ok for a in alerts)
     s = evaluate.score_drive(alerts, _truth(30, [_walker(30, t_emerge=2.5)]), "stuck")
     assert s.rejected == 29 and s.max_gap_s == pytest.approx(2.9) and s.t_first_approach is None
+
+
+def test_bearing_error_uses_the_alerts_own_frame_at_30_fps():
+    """candump -L rounds stamps to 1 us: frame 205 of a 30 fps drive is logged at 6.833333 s."""
+    rows = [{"t": k / 30.0, "x": 0.0, "y": 0.0, "bearing": float(k), "dist": 5.0, "los": False}
+            for k in range(300)]
+    person = {"t_emerge": None, "rows": rows}
+    for k in range(300):
+        assert evaluate._true_bearing(person, float(f"{k / 30.0:.6f}"), 30.0) == float(k)

@@ -514,3 +514,28 @@ def test_the_overlay_shows_the_replayed_frame_with_its_own_homography_and_region
     drawn = cv2.imread(str(tmp_path / "unit" / "overlay.png"))
     assert np.array_equal(drawn, ov.draw(frame.image, H, geometry.Region(0.3, 2.0)))
     assert not np.array_equal(drawn, ov.draw(frame.image, H, geometry.Region()))
+
+
+def test_a_disk_that_fills_during_the_run_is_one_clear_error(tmp_path, monkeypatch, capsys) -> None:
+    """ENOSPC while alerts.csv / the profiles' spill are written: one error naming the folder, not a chain of
+    OSErrors from the clean-up (alerts.csv's flush fails again on the same disk)."""
+    import errno
+
+    from vehicle_nlos import replay_log
+
+    def full(self, *args):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    close_csv = replay_log.ReplayLog.close_csv
+
+    def close_full(self):  # as a file's close() on a full disk: the flush fails, the file is closed all the same
+        if self._csv_file is not None:
+            close_csv(self)
+            raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(replay_log.ReplayLog, "profile", full)
+    monkeypatch.setattr(replay_log.ReplayLog, "close_csv", close_full)
+    out = tmp_path / "out"
+    assert main(["replay", str(DRIVE), "--out", str(out), "--duration", "0.5"]) == 2
+    err = capsys.readouterr().err
+    assert "cannot write the outputs: No space left on device" in err and "Traceback" not in err

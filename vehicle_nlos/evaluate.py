@@ -145,7 +145,9 @@ def _approaching_people(truth: Truth) -> list[dict]:
 
 def _true_bearing(person: dict, t: float, fps: float) -> float:
     rows = person["rows"]
-    k = min(max(int(math.floor(t * fps + 1e-6)), 0), len(rows) - 1)
+    # the frame at or before ``t`` to the log's 1 us: frame 205 at 30 fps is logged as 6.833333 s
+    # (204.99999 frames), and is frame 205, not 204
+    k = min(max(int(math.floor(t * fps + STAMP_TOL_S * fps + 1e-9)), 0), len(rows) - 1)
     return float(rows[k]["bearing"])
 
 

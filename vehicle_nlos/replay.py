@@ -16,6 +16,8 @@ summary and the outputs does not grow with the drive (`replay_log`).
 from __future__ import annotations
 
 import argparse
+import contextlib
+import errno
 import math
 import sys
 import time
@@ -222,10 +224,16 @@ def replay(drive_path: str | Path, *, can_log: str | Path | None = None, out: st
     except KeyboardInterrupt:  # Ctrl-C: stop here, and keep what was replayed (outputs, summary)
         result.interrupted = ended = True
     except BaseException as exc:
-        log.close()
+        with contextlib.suppress(OSError):  # a full disk fails alerts.csv's last flush too: report the run's error
+            log.close()
+        kept = ", ".join(str(part) for part in staged.values() if part.exists())
         if staged:
-            exc.add_note(f"the outputs of an earlier run are kept; this run's, until it failed: "
-                         f"{', '.join(str(part) for part in staged.values() if part.exists())}")
+            exc.add_note(f"the outputs of an earlier run are kept; this run's, until it failed: {kept}")
+        if isinstance(exc, OSError) and exc.errno in _WRITE_ERRORS:  # writing alerts.csv / the profiles' spill
+            raise ConfigError(f"cannot write the outputs: {exc.strerror or exc} (an earlier run's are kept; "
+                              f"this run's, until it failed, under their .partial names)", file=out_dir or can_log,
+                              key="out" if out_dir else "--can-log",
+                              expected="a folder with room to write") from exc
         raise
     finally:
         executor.stop()
@@ -267,10 +275,15 @@ def partial_path(path: Path) -> Path:
     return path.with_name(f"{path.stem}.partial{path.suffix}")
 
 
+_WRITE_ERRORS = {errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EIO, errno.EFBIG}
+
+
 def _discard(staged: dict[Path, Path]) -> None:
-    """Remove what a run that never started wrote under the partial names."""
+    """Remove what a run that never started wrote under the partial names (what cannot be removed, on
+    a read-only filesystem, was not written either: the error that stopped the run is the one to report)."""
     for part in staged.values():
-        part.unlink(missing_ok=True)
+        with contextlib.suppress(OSError):
+            part.unlink(missing_ok=True)
 
 
 def _publish_staged(staged: dict[Path, Path], result: ReplayResult) -> None:
@@ -299,14 +312,20 @@ def write_outputs(result: ReplayResult, out_dir: Path, first: tuple[msgs.Image, 
 
     def attempt(name: str, make: Callable[[Path], object]) -> None:
         path = out_dir / name
+        part = partial_path(path)  # a file cut short (a full disk) never takes the name
         try:
-            if make(path) is False:  # cv2.imwrite says False
+            if make(part) is False:  # cv2.imwrite says False
                 raise OSError("could not be written")
+            part.replace(path)
             result.written.append(path)
+            return
         except ConfigError as exc:  # already names the file
-            result.problems.append(str(exc))
+            result.problems.append(str(exc).replace(part.name, path.name))
         except (OSError, ValueError, cv2.error) as exc:
             result.problems.append(f"{path}: {exc}")
+        for stale in (part, path):  # nor is an earlier run's left beside this one's (as those not made, below)
+            with contextlib.suppress(OSError):
+                stale.unlink(missing_ok=True)
 
     if first is not None:
         image, patch = first
