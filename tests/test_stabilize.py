@@ -802,3 +802,53 @@ def test_node_says_why_a_frame_was_invalid(moving):
                                               faults=msgs.Fault.NO_FRAMES))
     ex.stop()
     assert [p.faults for p in seen] == [msgs.Fault.NONE, msgs.Fault.CORRUPT_FRAME, msgs.Fault.NO_FRAMES]
+
+
+def test_a_lasting_exposure_drop_is_not_motion_blur():
+    """An auto-exposure step, a cloud, shade: the image at 0.75 of its brightness from frame 30 on. The blur
+    test compared the gradients with a level that only accepted frames update, so every later frame was
+    'motion blur', a parked car lost for the rest of the drive; sharpness per grey level of the frame is
+    what blur lowers and a gain does not."""
+    d, frames, ref, _ = _committed("parked_empty")
+    f = [frames[k] if k < 30 else np.clip(frames[k] * 0.75, 0, 255).astype(np.uint8) for k in range(90)]
+    _, res = run(f, ref, H0=d.image_to_ground)
+    assert all(r.valid for r in res[:30]) and sum(r.valid for r in res[30:]) >= 55, \
+        sorted({r.reason for r in res[30:] if not r.valid})
+    blurred = [cv2.GaussianBlur(x, (0, 0), 3.0) for x in frames[30:40]]
+    _, res = run(list(frames[:30]) + blurred, ref, H0=d.image_to_ground)
+    assert not any(r.valid for r in res[30:]) and {r.reason for r in res[30:]} == {"motion blur"}
+
+
+def test_a_moving_car_blind_for_a_third_of_a_second_is_found_again_where_it_drove_on():
+    """After 10 black frames at ~4 m/s the tracker started from the last good view, which the car had
+    left: it never found the floor again (the ORB fallback finds no match on the faint texture), and the
+    system was blind for the rest of the drive. It now starts from the last frame-to-frame motion carried
+    on over the gap."""
+    d, frames, ref, moved = _committed("moving_fast_approach")
+    f = list(frames[:100])
+    f[40:50] = [np.zeros_like(frames[0])] * 10
+    _, res = run(f, ref, H0=d.image_to_ground)
+    assert not any(r.valid for r in res[40:50])
+    first = next(i for i, r in enumerate(res[50:]) if r.valid) + 50
+    assert first < 50 + FPS // 2 and sum(r.valid for r in res[first:]) >= 0.95 * len(res[first:])
+    assert np.median([errors(r.H, m if r.quality.frame else h)[0]
+                      for r, h, m in zip(res[first:], ref[first:], moved[first:]) if r.valid]) < 1.0
+
+
+def test_a_standing_car_that_shakes_keeps_a_bounded_number_of_corner_measurements():
+    """Shaking by a few pixels a frame (an idling truck, a loose mount), the corner is measured on every frame
+    and no keyframe is made: the measurements piled up without bound and each frame averaged them all (a
+    frame's cost grew with the drive: 0.6 -> 1 ms after 3000 frames, ~16 ms after 45 minutes)."""
+    from vehicle_nlos.stabilize import ANCHOR_MAX_OBS
+
+    d, frames, _, _ = _committed("parked_empty")
+    rng = np.random.default_rng(0)
+    st = Stabilizer(d.image_to_ground, frames[0].shape)
+    held = []
+    for k in range(ANCHOR_MAX_OBS + 400):
+        dx, dy = rng.uniform(-3, 3, 2)
+        f = cv2.warpAffine(frames[k % 60], np.float32([[1, 0, dx], [0, 1, dy]]), frames[0].shape[::-1],
+                           borderMode=cv2.BORDER_REFLECT)
+        st.update(f)
+        held.append(len(st._anchor_obs))
+    assert max(held) == ANCHOR_MAX_OBS  # they were measured on (nearly) every frame, and are capped

@@ -250,3 +250,34 @@ def test_live_the_node_waits_for_each_frame_and_publishes_the_same_patches(drive
     for seq, p in live.items():
         q = here[seq]
         assert p.valid == q.valid and np.array_equal(p.H, q.H) and np.array_equal(p.values, q.values)
+
+
+def test_a_hung_child_is_killed_and_reported_not_waited_for(drive, monkeypatch):
+    """A child that stops answering (stopped, deadlocked) was waited for without end: the replay hung. It is
+    killed after `_RESULT_TIMEOUT_S` and the error says so; a child gone before a frame is handed over is
+    'died', not a bare BrokenPipeError."""
+    import os
+    import signal
+
+    import vehicle_nlos.stabilize_process as sp
+
+    monkeypatch.setattr(sp, "_RESULT_TIMEOUT_S", 2.0)
+    H0, frames = drive
+    hung = _process(H0, frames[0].shape)
+    hung.submit(frames[0])
+    hung.result()
+    os.kill(hung._proc.pid, signal.SIGSTOP)
+    hung.submit(frames[1])
+    with pytest.raises(RuntimeError, match="did not answer a frame within 2 s"):
+        hung.result()
+    assert hung._proc.poll() is not None  # killed, not left stopped
+    hung.close()
+    gone = _process(H0, frames[0].shape)
+    gone.submit(frames[0])
+    gone.result()
+    gone._proc.kill()
+    gone._proc.wait()
+    with pytest.raises(RuntimeError, match="died"):
+        for k in range(1, 50):  # the socket may take a send or two to report the peer gone
+            gone.submit(frames[k % len(frames)])
+    gone.close()

@@ -169,14 +169,20 @@ and by ``tests/test_stabilize.py`` on exact synthetic warps):
   area resize by a non-integer factor costs more than the smaller image saves.
 - **Failure is detected, not hidden.** A frame is invalid (state LOST) when it is
   black or flat, frozen (more than ``max_duplicate_run`` identical frames in a
-  row), blurred (x or y sharpness below ``blur_ratio`` of its running level), has
-  too few tracked features or inliers, gives a degenerate homography, or implies
-  a jump of the corner pixel or of the ground scale no vehicle can make
-  (``max_jump`` of the image width, ``max_scale_step``, per frame elapsed). The
-  keyframe and the last good estimate are kept; every later frame tries to
-  re-acquire against that keyframe (KLT from the last good estimate, then ORB
-  matching), and the output turns valid again by itself. A valid output always
-  has a homography that fits the frame's own features.
+  row), blurred (x or y sharpness per grey level of the frame below ``blur_ratio``
+  of its running level: a global gain, an exposure step, scales the gradients
+  with the mean and is not blur, which it was for ever after), has too few
+  tracked features or inliers, gives a degenerate homography, or implies a jump
+  of the corner pixel or of the ground scale no vehicle can make (``max_jump`` of
+  the image width, ``max_scale_step``, per frame elapsed). The keyframe and the
+  last good estimate are kept; every later frame tries to re-acquire against
+  that keyframe (KLT from the last frame-to-frame motion carried on over the
+  frames lost, a driving car having driven on; then from the last good estimate,
+  the car stopped; then ORB matching), and the output turns valid again by
+  itself. A valid output always has a homography that fits the frame's own
+  features. Not yet good enough: a moving car blind for more than ~0.5 s
+  (moving_fast_approach 10 black frames is found again, 20 are not) stays lost,
+  as ORB finds no matches on the sim's faint floor texture.
 - **Parked vehicle.** While the last tracked frame moved less than
   ``static_check_max_px``, each frame's quarter-size thumbnail is compared with
   the last tracked frame's by one Gauss-Newton step of an affine motion fit
@@ -201,6 +207,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections import deque
 from dataclasses import dataclass, fields
 
 import cv2
@@ -216,6 +223,9 @@ from vehicle_nlos.stats import median
 StabState = msgs.StabState
 
 _METHODS = {"magsac": cv2.USAC_MAGSAC, "ransac": cv2.RANSAC}
+# corner measurements kept between keyframes (the newest): a shaking standing car measures one a frame and
+# makes no keyframe, and each frame averages them (20 s at 30 fps; the committed drives never hold as many)
+ANCHOR_MAX_OBS = 600
 RECENTRE_MAX_VERTICAL_DEG = 5.0  # a corner's vertical edge this far from the camera's vertical: not re-centred on
 
 
@@ -494,7 +504,8 @@ class Stabilizer:
         self._upkeep: tuple | None = None
         self._anchor = AnchorFilter(cfg.anchor_drift_m, cfg.anchor_drift_px, cfg.anchor_noise_px, cfg.anchor_bias_px)
         self._anchor_hops = 0  # keyframes made since the one whose measurements last updated the filter
-        self._anchor_obs: list[np.ndarray] = []  # ground positions of the corner measured since the last keyframe
+        # ground positions of the corner measured since the last keyframe (the newest ANCHOR_MAX_OBS)
+        self._anchor_obs: deque[np.ndarray] = deque(maxlen=ANCHOR_MAX_OBS)
         self._anchor_vertical = np.array([0.0, -1.0])  # image direction of the vertical edge (last fit)
         self._anchor_signs = (0.0, 0.0)  # grey-level step signs of (wall base, vertical edge), once learnt
         self._anchor_hit = False  # the last measurement found the corner (the next may search its edges at once)
@@ -537,7 +548,10 @@ class Stabilizer:
         self._dup_run = self._dup_run + 1 if dup else 0
         if self._dup_run > cfg.max_duplicate_run:
             return self._invalid("frozen image (duplicated frames)")
-        sharp = _sharpness(half)
+        # per grey level of the frame: a global gain (auto-exposure, a cloud, shade) scales the gradients as it
+        # scales the mean, blur lowers the gradients only; else a lasting exposure drop is 'blur' for ever (the
+        # running level follows accepted frames only)
+        sharp = _sharpness(half) / max(float(mean[0, 0]), 1.0)
         if self._sharp_ref is not None and np.min(sharp / self._sharp_ref) < cfg.blur_ratio:
             return self._invalid("motion blur")
         if self._kf is None:
@@ -547,7 +561,10 @@ class Stabilizer:
 
         img, small = self._pyramid(gray, half)
         self.tracked += 1
-        res = self._track(img, small, self._G)
+        coasted = self._coasted()
+        res = self._track(img, small, self._G if coasted is None else coasted)
+        if coasted is not None and not isinstance(res, tuple):  # the car stopped during the loss: where it was
+            res = self._track(img, small, self._G)
         if not isinstance(res, tuple) and self._since_valid > 0 and cfg.reacquire_orb and cfg.tracker == "klt":
             G0 = self._orb_guess(img)
             if G0 is not None:
@@ -818,6 +835,18 @@ class Stabilizer:
             return None
         return self._velocity @ self._G
 
+    def _coasted(self) -> np.ndarray | None:
+        """After a loss: keyframe -> this frame by the last frame-to-frame motion applied once per frame
+        elapsed since the last valid one (a driving car goes on driving while the image is unusable; the
+        last good estimate alone is a view it left long ago). None when there was no loss or no motion."""
+        if not self._since_valid or self._velocity is None or self.cfg.tracker != "klt":
+            return None
+        n = min(self._since_valid + 1, self.cfg.max_gap_frames)
+        G = np.linalg.matrix_power(self._velocity, n) @ self._G
+        if not np.all(np.isfinite(G)) or G[2, 2] == 0:
+            return None
+        return G / G[2, 2]
+
     def _nearly_still(self) -> bool:
         """The last tracked frame moved less than ``coarse_skip_max_px``: the last estimate is
         within a pixel or two, as close as the coarse pass would bring it (a parked car's idle
@@ -1028,7 +1057,7 @@ class Stabilizer:
         The filter starts only from the first keyframe's measurements, whose homography is the drive's
         calibration (the chain's offset is zero there by definition): a drive whose first keyframe gives
         fewer than ``anchor_min_samples`` of them is not anchored at all."""
-        obs, self._anchor_obs = self._anchor_obs, []
+        obs, self._anchor_obs = self._anchor_obs, deque(maxlen=ANCHOR_MAX_OBS)
         if len(obs) < self.cfg.anchor_min_samples or (self._anchor.x is None and self._anchor_hops > 0):
             return
         seen = np.mean(obs, axis=0)

@@ -52,6 +52,7 @@ from vehicle_nlos.stabilize import StabConfig, StabResult, Stabilizer
 
 SLOTS = 3  # frames in flight: the replay has two outstanding (the one delivered, the one looked ahead)
 _START_TIMEOUT_S = 60.0  # a new interpreter imports numpy and OpenCV first
+_RESULT_TIMEOUT_S = 30.0  # a frame takes milliseconds: a child silent this long is hung (stopped, deadlocked)
 _ALIGN = 64
 Maps = PixelMaps | TexelMaps  # what a sampler's compute_maps makes
 
@@ -151,7 +152,10 @@ class TrackerProcess:
             if gray.shape != self.layout.shape or gray.dtype != np.uint8:
                 raise ValueError(f"frame {gray.shape} {gray.dtype}: expected {self.layout.shape} uint8 grey")
             self._slots[slot]["frame"].reshape(self.layout.shape)[:] = gray
-        self._conn.send((slot, gray is not None, int(dropped), reason))
+        try:
+            self._conn.send((slot, gray is not None, int(dropped), reason))
+        except OSError:
+            raise RuntimeError(f"tracker process died (exit code {self._proc.wait(5.0)})") from None
         self._outstanding.append(slot)
         self.frames += 1
 
@@ -168,7 +172,7 @@ class TrackerProcess:
             self._ready = True
         slot = self._outstanding[0]
         try:
-            r, maps = self._take(None)
+            r, maps = self._take(_RESULT_TIMEOUT_S, started=True)
         finally:
             self._outstanding.popleft()
         if maps is None:
@@ -178,10 +182,14 @@ class TrackerProcess:
         return r, kind.from_parts({name: v[name][:int(np.prod(shape))].reshape(shape) for name, shape in shapes.items()},
                                   meta)
 
-    def _take(self, timeout_s: float | None) -> object:
+    def _take(self, timeout_s: float, started: bool = False) -> object:
         try:
-            if timeout_s is not None and not self._conn.poll(timeout_s):
-                raise RuntimeError(f"tracker process did not start within {timeout_s:.0f} s")
+            if not self._conn.poll(timeout_s):
+                self._proc.kill()  # hung: it would never answer, and the replay must not wait for ever
+                self._proc.wait()
+                self._conn.close()
+                what = "did not answer a frame" if started else "did not start"
+                raise RuntimeError(f"tracker process {what} within {timeout_s:.0f} s (killed)")
             kind, value = self._conn.recv()
         except (EOFError, OSError):
             raise RuntimeError(f"tracker process died (exit code {self._proc.wait(5.0)})") from None
