@@ -50,7 +50,7 @@ _TRACKING = {
     "win_size": ("KLT window (processing px)", 5, 61),
     "pyr_levels": ("KLT pyramid levels of the coarse pass", 0, 8),
     "coarse_features": ("features in the coarse pass", 8, 1000),
-    "fine_levels": ("KLT pyramid levels of the fine pass", 0, 4),
+    "fine_levels": ("KLT pyramid levels of the fine pass", 0, 3),
     "retrack_px": ("fine pass repeated when it moves the estimate this far (full-res px)", 0.0, 100.0),
     "min_features": ("fewer tracked features: LOST", 8, 5000),
     "min_inliers": ("fewer homography inliers: LOST", 8, 5000),
@@ -142,7 +142,12 @@ class Stabilizer(Node):
         except GeometryError:
             raise self.param_error("rho_min", f"{self.param('rho_min')} with rho_max {self.param('rho_max')}",
                                    "0 <= rho_min < rho_max (metres)") from None
-        self.config = StabConfig.from_params({name: self.param(name) for name in _TRACKING})
+        try:
+            self.config = StabConfig.from_params({name: self.param(name) for name in _TRACKING})
+        except ParameterError as exc:  # the values together (min_inliers and min_features, ...): name the node
+            name = exc.key or "?"
+            raise self.param_error(name, f"{self.param(name) if name in _TRACKING else ''} ({exc.message})",
+                                   exc.expected or "a value consistent with the other parameters") from None
         raster, (lo, hi) = self.param("sample_raster_m"), TEXEL_RANGE_M
         if raster and not lo <= raster <= hi:
             raise self.param_error("sample_raster_m", f"{raster} m", f"0 (bin pixels) or a texel of {lo}-{hi} m")

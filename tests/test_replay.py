@@ -139,6 +139,8 @@ def test_bad_span_or_output_folder_is_one_clear_line(args, words, capsys) -> Non
     # values each fine alone, inconsistent together: the node, the key and the source are named
     (["--param", "stabilizer.rho_min:=3.5"], ["command line", "'rho_min'", "/stabilizer", "rho_max 3.0"]),
     (["--param", "detector.warmup_s:=0.5"], ["command line", "'warmup_s'", "/detector", "settling time"]),
+    # the tracker's own consistency check named the key alone, not the node or where the value came from
+    (["--param", "stabilizer.min_inliers:=4000"], ["command line", "'min_inliers'", "/stabilizer", "min_features"]),
     (["--can-log", "x.txt"], ["key '--can-log'", "x.txt", ".log"]),
 ])
 def test_bad_param_override_is_one_clear_line(args, words, capsys) -> None:
