@@ -102,10 +102,14 @@ class CanAlert(Node):
             raise ConfigError(f"cannot write the CAN log: {exc.strerror or exc}", file=target, key="can_log") from None
 
     def on_stop(self) -> None:
-        if getattr(self, "writer", None) is not None:
-            self.writer.stop()
-        if getattr(self, "sender", None) is not None:
-            self.sender.close()
+        try:
+            if getattr(self, "writer", None) is not None:
+                self.writer.stop()
+        except OSError as exc:  # a full disk fails the log's last flush: say so, and still close the bus
+            self.log.error("cannot finish the CAN log %s: %s", self.param("can_log"), exc.strerror or exc)
+        finally:
+            if getattr(self, "sender", None) is not None:
+                self.sender.close()
 
 
 NODE = CanAlert

@@ -507,6 +507,37 @@ def test_two_replays_write_byte_identical_logs(tmp_path):
     assert first.timestamp == 0.0 and not first.is_rx
 
 
+def test_a_can_log_that_cannot_be_finished_still_closes_the_bus(tmp_path, monkeypatch, caplog):
+    """A full disk fails the log's last flush at stop: the error escaped on_stop (a traceback in the log) and
+    the bus was left open; now it is one line and the bus is shut down."""
+    import errno
+    import logging
+
+    from vehicle_nlos.can.bus import ResilientSender
+
+    closed = []
+    real_close = ResilientSender.close
+
+    def close(self) -> None:
+        closed.append(1)
+        real_close(self)
+
+    monkeypatch.setattr(ResilientSender, "close", close)
+    ex = DeterministicExecutor()
+    node = ex.add_node(CanAlert(params={"channel": f"stop-{tmp_path.name}", "can_log": str(tmp_path / "c.log")}))
+    ex.publish("nlos/detection", det(0.0))
+
+    def full() -> None:
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(node.writer, "stop", full)
+    with caplog.at_level(logging.ERROR):
+        ex.stop()
+    assert closed == [1]
+    said = [r for r in caplog.records if "cannot finish the CAN log" in r.getMessage()]
+    assert len(said) == 1 and "No space left on device" in said[0].getMessage() and not said[0].exc_info
+
+
 def test_node_survives_a_full_receive_queue_and_reports_it(tmp_path):
     """A real python-can failure: a consumer's bounded queue is full, so send() raises
     CanOperationError; the node keeps going, reports it, and recovers when it drains."""
