@@ -264,14 +264,20 @@ class Stabilizer(Node):
         if seq <= 0 or self.param("image_to_ground") or not self.param("drive"):
             return  # the first frame here is the one H0 is for
         self.log.info("tracking the drive's frames before frame %d first (its image_to_ground is frame 0's)", seq)
+        usable = 0
         with source_for_drive(drive_format.load(self.param("drive")), encoding="mono8") as src:
             while (frame := src.read()) is not None and frame.seq < seq:
                 gray = frame.image if frame.valid else None
+                usable += gray is not None
                 if self.process is not None:
                     self.process.submit(gray, dropped=frame.dropped, reason=INVALID_FRAME)
                     self.process.result()
                 else:
                     self._track_grey(gray, frame.dropped)
+        if not usable:  # nothing carried the homography from frame 0 to here
+            self.log.warning("none of the drive's frames before frame %d could be read: its image_to_ground, "
+                             "frame 0's, is taken for frame %d (a moving camera's first patches are off until "
+                             "the corner is measured)", seq, seq)
 
     def _submit(self, msg: msgs.Image) -> bool:
         """Queue the frame in the tracker process; False before the first valid frame (nothing to track)."""

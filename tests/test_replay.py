@@ -222,7 +222,7 @@ def _image_drive(tmp_path: Path, frames: int, damage: dict[int, str]) -> Path:
     return path
 
 
-def test_damaged_frames_are_survived_reported_and_unavailable(tmp_path: Path) -> None:
+def test_damaged_frames_are_survived_reported_and_unavailable(tmp_path: Path, caplog) -> None:
     """Unreadable first frames (before there is anything to track: the tracker process was once
     handed the next frame ahead and the replay stopped with an error), a frame of another size
     mid-stream and unreadable frames later: the replay goes on, those frames' detections are
@@ -232,6 +232,8 @@ def test_damaged_frames_are_survived_reported_and_unavailable(tmp_path: Path) ->
     child = replay(drive, can_log=tmp_path / "child.log", keep_messages=True)
     inline = replay(drive, can_log=tmp_path / "inline.log", params=["stabilizer.tracker_process:=false"])
     assert child.frames == inline.frames == 90
+    # the drive's homography is frame 0's, and frames 0-1 were unreadable: tracking starts on frame 2 with it
+    assert sum("frames before frame 2 could be read" in r.getMessage() for r in caplog.records) == 2
     assert (tmp_path / "child.log").read_bytes() == (tmp_path / "inline.log").read_bytes()
     assert [d.seq for d in child.detections] == list(range(90))  # a detection for every frame, damaged ones too
     for d in child.detections:
