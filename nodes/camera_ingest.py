@@ -49,9 +49,9 @@ class CameraIngest(SourceNode):
         "encoding": Param("mono8", "published encoding (mono8: luma, Y plane when the video is YUV)",
                           choices=("mono8", "bgr8")),
         "frame_id": Param("camera", "frame_id of the published images"),
-        "depth_bits": Param(16, "bags and image folders: data bits of 16-bit frames, from the least significant "
-                                "bit up (12: a 12-bit camera's 0..4095); the top 8 of them are published",
-                            min=9, max=16),
+        "depth_bits": Param(16, "image folders and bags' sensor_msgs/Image (not CompressedImage): data bits of "
+                                "16-bit frames, from the least significant bit up (12: a 12-bit camera's 0..4095); "
+                                "the top 8 of them are published", min=9, max=16),
         "device": Param("", "v4l2: /dev/videoN; depthai: MxID/serial or IP ('' = first device)"),
         "width": Param(1280, "camera output width (px)", min=16, max=8192),
         "height": Param(720, "camera output height (px)", min=16, max=8192),

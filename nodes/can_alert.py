@@ -6,8 +6,9 @@ publishes ``nlos/can_status``. The decisions (UNAVAILABLE when blind, fault
 bits, counters, CRC) are `vehicle_nlos.can.alerts.CanAlertLogic`; this shell
 owns the bus (`ResilientSender`: failures never stop the pipeline) and the
 optional candump ``-L`` log of every frame that went out, stamped with the
-drive time of the camera frame it reports (the periodic frames of a silent
-camera with their tick time: `vehicle_nlos.can.alerts`); two replays give
+drive time of the camera frame it reports (a periodic frame with no camera
+frame in the last half cycle, as from a silent camera, a drive below 20 fps
+or at startup, with its tick time: `vehicle_nlos.can.alerts`); two replays give
 identical logs. Live the stamps are the monotonic clock's, the cameras' time base.
 """
 

@@ -42,11 +42,12 @@ class Fault(enum.IntFlag):
     NO_FRAMES = 1 << 0  # camera dropped or stalled
     CORRUPT_FRAME = 1 << 1
     STAB_LOST = 1 << 2
-    REGION_SMALL = 1 << 3  # too few observation pixels to see anything (or most without pixel noise: clipped)
+    REGION_SMALL = 1 << 3  # too few usable observation pixels (clipped cells not counted), pixels in under
+    # min_psi_coverage of the psi bins, or most without pixel noise (clipped, black, frozen)
     BACKGROUND_RESET = 1 << 4  # global change, background re-initialising
     CAN_SEND = 1 << 5  # frames could not be sent
     STARTUP = 1 << 6  # warming up
-    RATE_LOW = 1 << 7  # an input topic is below its nominal rate
+    RATE_LOW = 1 << 7  # frame rate over the last second below can_alert's rate_low_fraction of its nominal rate
 
 
 def flag_names(flags: enum.Flag) -> list[str]:

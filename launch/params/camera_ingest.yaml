@@ -13,7 +13,8 @@ camera_ingest:
     read_ahead: 4              # files: frames decoded ahead in a thread while the graph works (0 = off)
     encoding: mono8            # mono8 (luma: the Y plane of YUV video, limited range stretched to 0-255) | bgr8
     frame_id: camera
-    depth_bits: 16             # bags, image folders: data bits of 16-bit frames (12: a 12-bit camera's 0..4095)
+    depth_bits: 16             # image folders, bags' sensor_msgs/Image (not CompressedImage): data bits of
+                               # 16-bit frames (12: a 12-bit camera's 0..4095)
     # live cameras
     device: ""                 # v4l2: /dev/videoN; depthai: MxID/serial or IP ('' = first USB device)
     width: 1280

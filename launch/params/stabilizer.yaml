@@ -52,8 +52,8 @@ stabilizer:
     win_size: 15            # KLT window, processing px
     pyr_levels: 3           # coarse pass pyramid (on the half-size image): absorbs jolts of ~60 px
     coarse_features: 48     # features in the coarse pass (a cheap first estimate)
-    fine_levels: 0          # fine pass pyramid: it starts from the coarse estimate, within a few px (one level
-                            # more while re-acquiring)
+    fine_levels: 0          # fine pass pyramid (0-3): it starts from the coarse estimate, within a few px (at
+                            # least one level while re-acquiring)
     retrack_px: 4.0         # fine pass moved the estimate this far from its start: repeat it once
     predict_velocity: true  # start the fine pass from the last frame-to-frame motion applied again (constant
                             # velocity); the coarse pass runs only when that fails or lands > predict_max_px away

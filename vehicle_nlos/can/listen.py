@@ -55,7 +55,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     src.add_argument("--interface", metavar="I", default="",
                      help="python-can interface (default: python-can config: can.rc, CAN_INTERFACE, ~/.canrc)")
     parser.add_argument("--channel", metavar="C", default="", help="bus channel, e.g. can0 (default: python-can config)")
-    parser.add_argument("--bitrate", metavar="B", type=int, default=0, help="bit rate (default: interface's)")
+    parser.add_argument("--bitrate", metavar="B", type=int, default=0,
+                        help="bit rate (default: python-can config: CAN_BITRATE, can.rc, else the interface's)")
     parser.add_argument("--json", action="store_true", help="print JSON lines instead of text")
     parser.add_argument("--all", action="store_true",
                         help="a line whenever any signal changes (default: level, state and fault changes)")
