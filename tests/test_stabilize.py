@@ -819,18 +819,19 @@ def test_a_lasting_exposure_drop_is_not_motion_blur():
     assert not any(r.valid for r in res[30:]) and {r.reason for r in res[30:]} == {"motion blur"}
 
 
-def test_a_moving_car_blind_for_a_third_of_a_second_is_found_again_where_it_drove_on():
+@pytest.mark.parametrize("gap", [10, 20])
+def test_a_moving_car_blind_for_up_to_two_thirds_of_a_second_is_found_again_where_it_drove_on(gap):
     """After 10 black frames at ~4 m/s the tracker started from the last good view, which the car had
     left: it never found the floor again (the ORB fallback finds no match on the faint texture), and the
     system was blind for the rest of the drive. It now starts from the last frame-to-frame motion carried
-    on over the gap."""
+    on over the gap, at a few speeds around the last (20 frames need 0.8 or 1.25 of it)."""
     d, frames, ref, moved = _committed("moving_fast_approach")
-    f = list(frames[:100])
-    f[40:50] = [np.zeros_like(frames[0])] * 10
+    f = list(frames[:110])
+    f[40:40 + gap] = [np.zeros_like(frames[0])] * gap
     _, res = run(f, ref, H0=d.image_to_ground)
-    assert not any(r.valid for r in res[40:50])
-    first = next(i for i, r in enumerate(res[50:]) if r.valid) + 50
-    assert first < 50 + FPS // 2 and sum(r.valid for r in res[first:]) >= 0.95 * len(res[first:])
+    assert not any(r.valid for r in res[40:40 + gap])
+    first = next(i for i, r in enumerate(res[40 + gap:]) if r.valid) + 40 + gap
+    assert first < 40 + gap + FPS // 2 and sum(r.valid for r in res[first:]) >= 0.95 * len(res[first:])
     assert np.median([errors(r.H, m if r.quality.frame else h)[0]
                       for r, h, m in zip(res[first:], ref[first:], moved[first:]) if r.valid]) < 1.0
 

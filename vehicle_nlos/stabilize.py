@@ -180,9 +180,11 @@ and by ``tests/test_stabilize.py`` on exact synthetic warps):
   frames lost, a driving car having driven on; then from the last good estimate,
   the car stopped; then ORB matching), and the output turns valid again by
   itself. A valid output always has a homography that fits the frame's own
-  features. Not yet good enough: a moving car blind for more than ~0.5 s
-  (moving_fast_approach 10 black frames is found again, 20 are not) stays lost,
-  as ORB finds no matches on the sim's faint floor texture.
+  features. The motion is carried on at ``COAST_FACTORS`` of its speed in turn.
+  Not yet good enough: a moving car blind for more than ~0.7-1 s
+  (moving_fast_approach 20 black frames are found again, 30 are not;
+  moving_approach 25, not 35) stays lost, as ORB finds no matches on the sim's
+  faint floor texture.
 - **Parked vehicle.** While the last tracked frame moved less than
   ``static_check_max_px``, each frame's quarter-size thumbnail is compared with
   the last tracked frame's by one Gauss-Newton step of an affine motion fit
@@ -212,6 +214,7 @@ from dataclasses import dataclass, fields
 
 import cv2
 import numpy as np
+from scipy.linalg import fractional_matrix_power
 
 from vehicle_nlos import msgs
 from vehicle_nlos.corner_anchor import (AnchorFilter, ground_jacobian, jacobian_entries, measure_corner,
@@ -223,6 +226,10 @@ from vehicle_nlos.stats import median
 StabState = msgs.StabState
 
 _METHODS = {"magsac": cv2.USAC_MAGSAC, "ransac": cv2.RANSAC}
+# after a loss, KLT starts from the last frame-to-frame motion carried over the frames lost times these, in turn:
+# black gaps found again with 1 alone / with these (/work/scratch/s31/stab/repro_recovery.py): moving_fast_approach
+# 10 frames / 20 (not 30), moving_standing not 30 / 30, moving_approach 25 / 25 (not 35)
+COAST_FACTORS = (1.0, 0.8, 1.25, 0.6, 1.5)
 # corner measurements kept between keyframes (the newest): a shaking standing car measures one a frame and
 # makes no keyframe, and each frame averages them (20 s at 30 fps; the committed drives never hold as many)
 ANCHOR_MAX_OBS = 600
@@ -561,9 +568,12 @@ class Stabilizer:
 
         img, small = self._pyramid(gray, half)
         self.tracked += 1
-        coasted = self._coasted()
-        res = self._track(img, small, self._G if coasted is None else coasted)
-        if coasted is not None and not isinstance(res, tuple):  # the car stopped during the loss: where it was
+        res = None
+        for coasted in self._coasted():  # after a loss: where the car would be had it kept its speed, or near it
+            res = self._track(img, small, coasted)
+            if isinstance(res, tuple):
+                break
+        if not isinstance(res, tuple):  # no loss; or the car stopped during it: where it was
             res = self._track(img, small, self._G)
         if not isinstance(res, tuple) and self._since_valid > 0 and cfg.reacquire_orb and cfg.tracker == "klt":
             G0 = self._orb_guess(img)
@@ -835,17 +845,20 @@ class Stabilizer:
             return None
         return self._velocity @ self._G
 
-    def _coasted(self) -> np.ndarray | None:
+    def _coasted(self) -> list[np.ndarray]:
         """After a loss: keyframe -> this frame by the last frame-to-frame motion applied once per frame
-        elapsed since the last valid one (a driving car goes on driving while the image is unusable; the
-        last good estimate alone is a view it left long ago). None when there was no loss or no motion."""
+        elapsed since the last valid one, and by ``COAST_FACTORS`` of that (a driving car goes on driving
+        while the image is unusable, a little faster or slower; the last good estimate alone is a view it
+        left long ago). Empty when there was no loss or no motion."""
         if not self._since_valid or self._velocity is None or self.cfg.tracker != "klt":
-            return None
+            return []
         n = min(self._since_valid + 1, self.cfg.max_gap_frames)
-        G = np.linalg.matrix_power(self._velocity, n) @ self._G
-        if not np.all(np.isfinite(G)) or G[2, 2] == 0:
-            return None
-        return G / G[2, 2]
+        out = []
+        for factor in COAST_FACTORS:
+            G = np.real(fractional_matrix_power(self._velocity, n * factor)) @ self._G
+            if np.all(np.isfinite(G)) and G[2, 2] != 0:
+                out.append(G / G[2, 2])
+        return out
 
     def _nearly_still(self) -> bool:
         """The last tracked frame moved less than ``coarse_skip_max_px``: the last estimate is
