@@ -15,6 +15,7 @@ posterior, as on compressed video).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -478,3 +479,51 @@ def test_a_right_hand_corner_sees_the_same_hidden_scene(tmp_path):
     xl, xr = (uniform_filter1d(p["x"][after], 15, axis=0) for p in (left, right))
     assert np.corrcoef(xl.ravel(), xr.ravel())[0, 1] > 0.9
     assert np.corrcoef(xl.ravel(), xr[:, ::-1].ravel())[0, 1] < 0.0
+
+
+@pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
+def test_a_non_finite_stamp_is_unavailable_and_the_detector_recovers(bad):
+    """A NaN stamp entered every bin's filter and the last stamp, which no later gap or backwards check could
+    reset: CLEAR for the rest of the drive, with snr and confidence NaN. It is a corrupt frame and a restart."""
+    cfg = DetectorConfig()
+    ps = make_profiles(None, 200, seed=1)
+    ps[100] = dataclasses.replace(ps[100], stamp=bad)
+    out = run(ps, cfg)
+    assert out[100].level == U and not out[100].valid and out[100].faults & Fault.CORRUPT_FRAME
+    for d in out:
+        assert math.isfinite(d.snr) and 0.0 <= d.confidence <= 1.0, (d.stamp, d.snr, d.confidence)
+    assert all(d.level == U for d in out[101:101 + int(cfg.rewarm_s * 30) - 1])  # warms up again
+    assert out[-1].level != U
+
+
+@pytest.mark.parametrize("kw", [{"motion_hold_s": 0.0}, {"approach_hold_s": 0.0},
+                                {"motion_hold_s": 0.0, "approach_hold_s": 0.0}])
+def test_zero_holds_neither_clear_a_detection_nor_flicker_approaching(kw):
+    """The holds may be 0: a detected frame was then CLEAR (MOTION never shown), and APPROACHING alternated
+    with MOTION or CLEAR every frame. A state is left only on a frame that no longer meets it."""
+    det = Detector(DetectorConfig(**kw))
+    levels = []
+    for p in make_profiles(approach, 200, seed=0):
+        z_enter = det.z_enter
+        d = det.update(p)
+        levels.append(d.level)
+        assert not (d.level == L and d.snr > z_enter), (d.stamp, d.snr, z_enter)
+    flips = sum(a == A_ and b != A_ for a, b in zip(levels[1:], levels[:-1]))
+    assert flips <= 2, flips
+
+
+def test_a_rewarm_longer_than_the_warmup_does_not_reopen_the_startup():
+    """rewarm_s above warmup_s (both allowed): one CLEAR frame at warmup_s, then STARTUP again until rewarm_s."""
+    cfg = DetectorConfig(rewarm_s=2.0)
+    out = run(make_profiles(None, 150, seed=0), cfg)
+    first_ok = next(k for k, d in enumerate(out) if d.level != U)
+    assert abs(out[first_ok].stamp - cfg.warmup_s) < 1e-6
+    assert all(d.level == L for d in out[first_ok:])
+
+
+@pytest.mark.parametrize("timeout", [0.01, 0.03])
+def test_a_short_track_timeout_keeps_a_track_that_is_fed_every_frame(timeout):
+    """track_timeout_s below the frame interval (allowed down to 0.01 s) ended every track at its second
+    frame, before its candidate was looked at: APPROACHING was impossible. The timeout counts frames without one."""
+    out = run(make_profiles(approach, 200, seed=0), DetectorConfig(track_timeout_s=timeout))
+    assert any(d.level == A_ for d in out)

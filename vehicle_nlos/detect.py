@@ -440,6 +440,7 @@ class Detector:
         self._last_t: float | None = None
         self._filter_t0 = math.nan  # when the filter (re)started
         self._avail_since: float | None = None
+        self._warm = False  # the warm-up since this (re)start is over
         self._startup = startup
         self._track: _Track | None = None
         self._entered = -math.inf  # time the current level was entered
@@ -468,6 +469,9 @@ class Detector:
     def update(self, profile: BearingProfile) -> Detection:
         t = float(profile.stamp)
         faults = self._input_faults(profile)
+        if not math.isfinite(t):  # a nan stamp would enter every bin's filter and defeat every later gap check
+            self._reset_filter(startup=self._startup)
+            return self._out(profile, AlertLevel.UNAVAILABLE, faults | Fault.CORRUPT_FRAME)
         if self._last_t is not None and (t - self._last_t > self.cfg.max_gap_s or t < self._last_t):
             self._reset_filter(startup=self._startup)  # outage or time jump: old evidence is stale
         if (faults and faults != Fault.REGION_SMALL) or not profile.valid:
@@ -479,9 +483,10 @@ class Detector:
         if faults:  # REGION_SMALL alone: learn from the valid profile (the region grows as a car nears the corner)
             self._track = None  # but decide nothing
             return self._out(profile, AlertLevel.UNAVAILABLE, faults)
-        warm = self.cfg.warmup_s if self._startup else self.cfg.rewarm_s
-        if not lasted(self._avail_since, t, warm):
-            return self._out(profile, AlertLevel.UNAVAILABLE, Fault.STARTUP)
+        if not self._warm:  # the warm-up is decided once per (re)start: _startup flips when it ends
+            if not lasted(self._avail_since, t, self.cfg.warmup_s if self._startup else self.cfg.rewarm_s):
+                return self._out(profile, AlertLevel.UNAVAILABLE, Fault.STARTUP)
+            self._warm = True
         self._startup = False
         return self._decide(profile, t, z)
 
@@ -602,11 +607,16 @@ class Detector:
         if level == AlertLevel.MOTION:
             if approach:
                 level = AlertLevel.APPROACHING
-            elif lasted(self._last_det, t, cfg.motion_hold_s) and lasted(self._entered, t, cfg.motion_hold_s):
+            elif (not detected and lasted(self._last_det, t, cfg.motion_hold_s)
+                  and lasted(self._entered, t, cfg.motion_hold_s)):
                 level = AlertLevel.CLEAR
         elif level == AlertLevel.APPROACHING:
-            if lasted(self._last_ok, t, cfg.approach_hold_s) and lasted(self._entered, t, cfg.approach_hold_s):
-                level = AlertLevel.CLEAR if lasted(self._last_det, t, cfg.motion_hold_s) else AlertLevel.MOTION
+            # a frame whose criterion holds (or that is detected) is not part of the delay before leaving
+            # (or before CLEAR), even with a zero hold
+            if (not (approach or keeps) and lasted(self._last_ok, t, cfg.approach_hold_s)
+                    and lasted(self._entered, t, cfg.approach_hold_s)):
+                level = (AlertLevel.CLEAR if not detected and lasted(self._last_det, t, cfg.motion_hold_s)
+                         else AlertLevel.MOTION)
         if level != self.level:
             self._entered = t
         self.level = level
@@ -641,9 +651,12 @@ class Detector:
         is_max = (eligible >= pad[:-2]) & (eligible >= pad[2:]) & (eligible > min(z_start, cfg.track_sigma))
         cand = np.flatnonzero(is_max)
         tr = self._track
-        if tr is not None and t - tr.last_hit > cfg.track_timeout_s:
-            tr = self._track = None
+        # the timeout counts frames *without* a candidate for the track: tested only when this one has none
+        # (tested first, a timeout below the frame interval killed every track at its second frame)
+        timed_out = tr is not None and t - tr.last_hit > cfg.track_timeout_s
         if cand.size == 0:
+            if timed_out:
+                self._track = None
             return
         sign = np.sign(z[cand])
 
@@ -665,6 +678,8 @@ class Detector:
             # start a track replaces it (a track locked onto a noise blob must not hide a target for its timeout)
             j = int(np.argmax(az[cand]))
             if az[cand[j]] <= z_start:
+                if timed_out:
+                    self._track = None
                 return  # nothing to switch to: an existing track coasts
             tr = self._track = _Track(float(sign[j]))
             b = bearing(j)
