@@ -17,14 +17,16 @@ with bench/throughput.py's drives (~25 s a drive the first time, two at a time).
 =================  =======  =========  ==========================  =======================
 drives             in time  negatives  bearing error median / max  before: in time, clean
 =================  =======  =========  ==========================  =======================
-committed          5/15     10/10      2.5 / 122 deg               4/15, 10/10
-``--reseed 1000``  0/15     10/10      4.6 / 15.8 deg              0/15, 10/10
-``--reseed 2000``  2/15     9/10       6.7 / 16.8 deg              2/15, 9/10
-``--reseed 3000``  6/15     10/10      1.1 / 9.7 deg               1/15, 10/10
-``--reseed 4000``  3/15     10/10      3.9 / 12.3 deg              3/15, 10/10
+committed          5/15     10/10      2.4 / 123 deg               4/15, 10/10
+``--reseed 1000``  0/15     10/10      5.7 / 63.0 deg              0/15, 10/10
+``--reseed 2000``  2/15     9/10       7.5 / 16.8 deg              2/15, 9/10
+``--reseed 3000``  6/15     10/10      1.1 / 10.0 deg              1/15, 10/10
+``--reseed 4000``  3/15     10/10      3.6 / 12.3 deg              3/15, 10/10
 =================  =======  =========  ==========================  =======================
 
-("Before": with ``detector.rate_sigma`` 2 instead of 1.5, detect.py; before that, corner_inference's
+(Bearing errors as measured on 2026-12-18, each alert against its own frame's truth row; earlier runs
+had given medians of 2.5, 4.6, 6.7, 1.1, 3.9 deg. "Before": with ``detector.rate_sigma`` 2 instead
+of 1.5, detect.py; before that, corner_inference's
 warm-up of 30 frames instead of 5 had given 3/15, 0/15, 1/15, 1/15, 1/15 in time.)
 Through the stabiliser's default ground texels, ground_raster.py. Bearing errors over 90 deg are
 first alerts after emergence: the committed parked_heavy_compression_approach's 1.7 s after. At 2000
