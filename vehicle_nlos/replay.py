@@ -25,7 +25,6 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-
 from vehicle_nlos import drive as drive_format
 from vehicle_nlos import msgs
 from vehicle_nlos.errors import ConfigError
@@ -177,96 +176,94 @@ def replay(drive_path: str | Path, *, can_log: str | Path | None = None, out: st
     except OSError as exc:
         raise ConfigError(f"cannot write alerts.csv: {exc.strerror or exc}", file=out_dir, key="out",
                           expected="a folder that can be written") from None
-    result = ReplayResult(drive=d, log=log)
-    log.attach(executor)
-    try:
-        executor.start()  # the nodes' set-up (the drive's frames opened) before anything is written into --out
-    except BaseException:
-        log.close()
-        _discard(staged)
-        raise
-    recording = None
-    if out_dir:
-        from vehicle_nlos.record import Recording
-
+    try:  # every way out closes the log (its spill files, alerts.csv if a failure left it open)
+        result = ReplayResult(drive=d, log=log)
+        log.attach(executor)
         try:
-            recording = Recording(staged[out_dir / "recording.mcap"], background=True,  # on the second core
-                                  camera_k=d.camera.K)
-        except (OSError, RuntimeError) as exc:  # foxglove's own errors are RuntimeErrors
-            executor.stop()
-            log.close()
+            executor.start()  # the nodes' set-up (the drive's frames opened) before anything is written into --out
+        except BaseException:
             _discard(staged)
-            raise ConfigError(f"cannot write the recording: {exc}", file=out_dir / "recording.mcap",
-                              key="out", expected="a folder that can be written") from None
-        recording.attach(executor)
-    frames = _FrameCounter()
-    executor.subscribe("/camera/image_raw", frames)
-    executor.subscribe("/ground/patch", frames.patch)
-    bar = None
-    if progress:
-        from vehicle_nlos.progress import ProgressBar
+            raise
+        recording = None
+        if out_dir:
+            from vehicle_nlos.record import Recording
 
-        bar = ProgressBar(f"replay {d.path.parent.name}")
-    total = _frames_in_span(known, d.fps, start, duration) if bar else None
-    drawn = 0
-    wall0 = time.perf_counter()
-    ended = False  # the drive's end or Ctrl-C, not a failure inside the run
-    try:
-        while executor.step():
-            if realtime and frames.first_stamp is not None:
-                lag = (frames.last_stamp - frames.first_stamp) - (time.perf_counter() - wall0)
-                if lag > 0:
-                    time.sleep(lag)
-            if bar and frames.n % 10 == 0 and frames.n != drawn:  # each 10th frame once (a frame is many steps)
-                drawn = frames.n
-                bar(frames.n, total)
-        ended = True
-    except KeyboardInterrupt:  # Ctrl-C: stop here, and keep what was replayed (outputs, summary)
-        result.interrupted = ended = True
-    except BaseException as exc:
-        with contextlib.suppress(OSError):  # a full disk fails alerts.csv's last flush too: report the run's error
-            log.close()
-        kept = ", ".join(str(part) for part in staged.values() if part.exists())
-        if staged:
-            exc.add_note(f"the outputs of an earlier run are kept; this run's, until it failed: {kept}")
-        if isinstance(exc, OSError) and exc.errno in _WRITE_ERRORS:  # writing alerts.csv / the profiles' spill
-            raise ConfigError(f"cannot write the outputs: {exc.strerror or exc} (an earlier run's are kept; "
-                              f"this run's, until it failed, under their .partial names)", file=out_dir or can_log,
-                              key="out" if out_dir else "--can-log",
-                              expected="a folder with room to write") from exc
-        raise
-    finally:
-        executor.stop()
-        result.wall_s = time.perf_counter() - wall0
-        if recording:
             try:
-                recording.close()
-            except (OSError, RuntimeError) as exc:  # a full disk: the rest is still written and reported
-                result.problems.append(f"{out_dir / 'recording.mcap'}: {exc.__cause__ or exc}")
-                staged[out_dir / "recording.mcap"].unlink(missing_ok=True)
-        log.close_csv()
-        if ended:
-            _publish_staged(staged, result)
-        if bar:
-            bar(frames.n, frames.n)
-            bar.close()
-    # Ctrl-C can cut a frame short between the camera and the detector: the frames replayed are those decided
-    n = min(frames.n, log.decided) if result.interrupted else frames.n
-    result.frames, result.decoded = n, min(frames.valid, n)
-    if not frames.n and not result.interrupted:
-        log.close()
-        raise ConfigError(f"no frame to replay from {start} s on" if start else "the drive has no frames",
-                          file=d.path, key="start" if start else "video",
-                          expected=f"a start within the drive ({known or 'its'} frames)"
-                          if start else "a video with frames")
-    result.drive_s = result.frames / d.fps if d.fps else frames.last_stamp - (frames.first_stamp or 0.0)
-    result.report = executor.report()
-    try:
+                recording = Recording(staged[out_dir / "recording.mcap"], background=True,  # on the second core
+                                      camera_k=d.camera.K)
+            except (OSError, RuntimeError) as exc:  # foxglove's own errors are RuntimeErrors
+                executor.stop()
+                _discard(staged)
+                raise ConfigError(f"cannot write the recording: {exc}", file=out_dir / "recording.mcap",
+                                  key="out", expected="a folder that can be written") from None
+            recording.attach(executor)
+        frames = _FrameCounter()
+        executor.subscribe("/camera/image_raw", frames)
+        executor.subscribe("/ground/patch", frames.patch)
+        bar = None
+        if progress:
+            from vehicle_nlos.progress import ProgressBar
+
+            bar = ProgressBar(f"replay {d.path.parent.name}")
+        total = _frames_in_span(known, d.fps, start, duration) if bar else None
+        drawn = 0
+        wall0 = time.perf_counter()
+        ended = False  # the drive's end or Ctrl-C, not a failure inside the run
+        try:
+            while executor.step():
+                if realtime and frames.first_stamp is not None:
+                    lag = (frames.last_stamp - frames.first_stamp) - (time.perf_counter() - wall0)
+                    if lag > 0:
+                        time.sleep(lag)
+                if bar and frames.n % 10 == 0 and frames.n != drawn:  # each 10th frame once (a frame is many steps)
+                    drawn = frames.n
+                    bar(frames.n, total)
+            ended = True
+        except KeyboardInterrupt:  # Ctrl-C: stop here, and keep what was replayed (outputs, summary)
+            result.interrupted = ended = True
+        except BaseException as exc:
+            with contextlib.suppress(OSError):  # a full disk fails alerts.csv's last flush too: closed quietly here
+                log.close_csv()
+            if staged:
+                kept = ", ".join(str(part) for part in staged.values() if part.exists())
+                exc.add_note(f"the outputs of an earlier run are kept; this run's, until it failed: {kept}")
+            if isinstance(exc, OSError) and exc.errno in _WRITE_ERRORS:  # writing alerts.csv / the profiles' spill
+                raise ConfigError(f"cannot write the outputs: {exc.strerror or exc} (an earlier run's are kept; "
+                                  f"this run's, until it failed, under their .partial names)", file=out_dir or can_log,
+                                  key="out" if out_dir else "--can-log",
+                                  expected="a folder with room to write") from exc
+            raise
+        finally:
+            executor.stop()
+            result.wall_s = time.perf_counter() - wall0
+            if recording:
+                try:
+                    recording.close()
+                except (OSError, RuntimeError) as exc:  # a full disk: the rest is still written and reported
+                    result.problems.append(f"{out_dir / 'recording.mcap'}: {exc.__cause__ or exc}")
+                    staged[out_dir / "recording.mcap"].unlink(missing_ok=True)
+            log.close_csv()
+            if ended:
+                _publish_staged(staged, result)
+            if bar:
+                bar(frames.n, frames.n)
+                bar.close()
+        # Ctrl-C can cut a frame short between the camera and the detector: the frames replayed are those decided
+        n = min(frames.n, log.decided) if result.interrupted else frames.n
+        result.frames, result.decoded = n, min(frames.valid, n)
+        if not frames.n and not result.interrupted:
+            raise ConfigError(f"no frame to replay from {start} s on" if start else "the drive has no frames",
+                              file=d.path, key="start" if start else "video",
+                              expected=f"a start within the drive ({known or 'its'} frames)"
+                              if start else "a video with frames")
+        result.drive_s = result.frames / d.fps if d.fps else frames.last_stamp - (frames.first_stamp or 0.0)
+        result.report = executor.report()
         if out_dir:
             write_outputs(result, out_dir, frames.first, truth)
+        return result
     finally:
-        log.close()
-    return result
+        with contextlib.suppress(OSError):  # a full disk: the error that ended the run is the one to report
+            log.close()
 
 
 def partial_path(path: Path) -> Path:

@@ -2,8 +2,8 @@
 
 The replay summary needs the alert changes and two counts; ``--out`` needs every frame's detection
 (``alerts.csv``) and bearing profile (``profiles.npz``, ``spacetime.png``). Holding each frame's
-`msgs.Detection` and `msgs.BearingProfile` until the end, as the replay first did, took ~2.5 KB a
-frame: ~270 MB for an hour of drive at 30 fps, and +11% of the process between minute 1 and minute 10
+`msgs.Detection` and `msgs.BearingProfile` until the end, as the replay first did, took ~2.7 KB a
+frame: ~290 MB for an hour of drive at 30 fps, and +14% of the process between minute 1 and minute 10
 of a looped 960x540 drive (issue 8 asks for memory flat within 10%). `ReplayLog` instead writes
 ``alerts.csv`` row by row as the run goes, and spills each profile's values to unlinked temporary
 files in the output folder, which the outputs read back memory-mapped at the end (`ProfileTable`).

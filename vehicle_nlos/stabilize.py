@@ -210,6 +210,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections import deque
+from collections.abc import Iterator
 from dataclasses import dataclass, fields
 
 import cv2
@@ -845,20 +846,18 @@ class Stabilizer:
             return None
         return self._velocity @ self._G
 
-    def _coasted(self) -> list[np.ndarray]:
+    def _coasted(self) -> Iterator[np.ndarray]:
         """After a loss: keyframe -> this frame by the last frame-to-frame motion applied once per frame
-        elapsed since the last valid one, and by ``COAST_FACTORS`` of that (a driving car goes on driving
-        while the image is unusable, a little faster or slower; the last good estimate alone is a view it
-        left long ago). Empty when there was no loss or no motion."""
+        elapsed since the last valid one, and by ``COAST_FACTORS`` of that, each made when asked for (a
+        driving car goes on driving while the image is unusable, a little faster or slower; the last good
+        estimate alone is a view it left long ago). None when there was no loss or no motion."""
         if not self._since_valid or self._velocity is None or self.cfg.tracker != "klt":
-            return []
+            return
         n = min(self._since_valid + 1, self.cfg.max_gap_frames)
-        out = []
         for factor in COAST_FACTORS:
             G = np.real(fractional_matrix_power(self._velocity, n * factor)) @ self._G
             if np.all(np.isfinite(G)) and G[2, 2] != 0:
-                out.append(G / G[2, 2])
-        return out
+                yield G / G[2, 2]
 
     def _nearly_still(self) -> bool:
         """The last tracked frame moved less than ``coarse_skip_max_px``: the last estimate is
